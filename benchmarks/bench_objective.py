@@ -8,6 +8,14 @@ process: per candidate in a Python loop (as the authors' reference implementatio
 evaluates its population) and vectorised over the whole population. The NumPy
 implementation is also the cross-check: its costs must equal the JAX costs.
 
+The float32 rows also time ``jaxrace.objective.shard_population``, the population split
+over one CPU device per core (XLA:CPU runs one program on one core; the script asks JAX
+for ``os.cpu_count()`` CPU devices before first use, ``--cpu-devices`` overrides).
+
+The machine is a shared VM: while both cores are busy the hypervisor may run other
+guests on them ("steal" time in /proc/stat). The script records the steal share of the
+timing phase, since it slows every variant, the NumPy loop included.
+
 Run: ``python benchmarks/bench_objective.py [--quick]``; prints a table and writes
 ``benchmarks/results/bench_objective.json``.
 """
@@ -26,13 +34,26 @@ import jax
 
 jax.config.update("jax_enable_x64", True)  # benchmark script, not library code: float64 runs too
 
+
+def _cpu_devices_from_argv(argv) -> int:
+    for i, a in enumerate(argv):
+        if a == "--cpu-devices" and i + 1 < len(argv):
+            return int(argv[i + 1])
+        if a.startswith("--cpu-devices="):
+            return int(a.split("=", 1)[1])
+    return os.cpu_count() or 1
+
+
+# must run before JAX creates its CPU client (script edge, never in the library)
+jax.config.update("jax_num_cpu_devices", max(1, _cpu_devices_from_argv(sys.argv[1:])))
+
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from jaxrace import nurbs  # noqa: E402
 from jaxrace.constraint_map import ConstraintMap  # noqa: E402
-from jaxrace.objective import BAD_COST, ObjectiveParams, make_objective  # noqa: E402
+from jaxrace.objective import BAD_COST, ObjectiveParams, make_objective, shard_population  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "bench_objective.json"
 
@@ -139,6 +160,23 @@ def interleaved(fns: dict, rounds: int, reps: int) -> dict:
     return {k: (min(v), float(np.median(v))) for k, v in meds.items()}
 
 
+def cpu_ticks() -> np.ndarray | None:
+    """Aggregate /proc/stat CPU ticks (user, nice, system, idle, iowait, irq, softirq, steal)."""
+    try:
+        with open("/proc/stat") as fh:
+            return np.array([int(v) for v in fh.readline().split()[1:9]], dtype=np.int64)
+    except (OSError, ValueError):
+        return None
+
+
+def steal_share(t0, t1) -> float | None:
+    """Share of all CPU ticks between two ``cpu_ticks`` readings taken by the hypervisor."""
+    if t0 is None or t1 is None or (t1 - t0).sum() <= 0:
+        return None
+    d = t1 - t0
+    return float(d[7] / d.sum())
+
+
 def load_track():
     """The kidney demo track, else an analytic ring corridor (if jaxrace.track is unavailable)."""
     try:
@@ -161,6 +199,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
     ap.add_argument("--n-control", type=int, default=16)
+    ap.add_argument("--cpu-devices", type=int, default=os.cpu_count() or 1,
+                    help="CPU devices for the sharded rows (read before JAX starts)")
     args = ap.parse_args(argv)
     reps, rounds = (5, 3) if args.quick else (9, 12)
 
@@ -180,21 +220,33 @@ def main(argv=None):
 
     rows = []
     load_start = os.getloadavg()
+    devices = jax.devices()
     print(f"track {name}, n = {spec.n_control}, D = {spec.size}, {os.cpu_count()} CPUs, "
-          f"load {load_start[0]:.1f}, jax {jax.__version__} {jax.default_backend()}")
+          f"{len(devices)} JAX devices, load {load_start[0]:.1f}, jax {jax.__version__} "
+          f"{jax.default_backend()}")
     print("cand/s: best round / median round, each round a burst of calls per variant")
     print(f"{'S':>5} {'pop':>4} {'dtype':>8} {'compile s':>9} {'jax best':>9} {'jax med':>8} "
-          f"{'np loop':>8} {'np batch':>8} {'x loop':>7} {'x batch':>7} {'max |dcost|':>11}")
+          f"{'np loop':>8} {'np batch':>8} {'x loop':>7} {'x batch':>7} {'max |dcost|':>11} "
+          f"{'steal':>6}")
     for S in (250, 1000):
         fns, meta = {}, {}
         thetas = {pop: theta0 + stds * rng.normal(size=(pop, spec.size)) for pop in (45, 64, 256)}
         for pop, thetas64 in thetas.items():
             ref = np_objective(thetas64, S=S, **np_args)
-            for dtype in (jnp.float32, jnp.float64):
+            variants = [(jnp.float32, 1), (jnp.float64, 1)]
+            if len(devices) > 1:
+                variants.insert(1, (jnp.float32, len(devices)))
+            for dtype, n_dev in variants:
                 f = make_objective(spec, S)
+                if n_dev > 1:
+                    f = jax.jit(shard_population(f, devices[:n_dev]))
                 cast = lambda a, dt=dtype: jnp.asarray(a, dt)  # noqa: E731
                 jargs = (cast(thetas64), cast(sdf), cast(sdf_origin), cast(sdf_res),
                          jax.tree_util.tree_map(cast, cmap), jax.tree_util.tree_map(cast, params))
+                if n_dev > 1:  # shared arguments live on every device, as in a sharded run
+                    mesh = jax.sharding.Mesh(np.asarray(devices[:n_dev]), ("population",))
+                    jargs = jargs[:1] + jax.device_put(
+                        jargs[1:], jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
                 t0 = time.perf_counter()
                 compiled = f.lower(*jargs).compile()
                 t_compile = time.perf_counter() - t0
@@ -204,7 +256,7 @@ def main(argv=None):
                 tol = 1e-9 if name_dt == "float64" else 2e-3
                 if not err < tol:
                     raise SystemExit(f"JAX and NumPy costs disagree: {err:.3e} ({name_dt}, S {S})")
-                key = (pop, name_dt)
+                key = (pop, name_dt, n_dev)
                 fns[key] = (lambda c=compiled, a=jargs: jax.block_until_ready(c(*a).cost))
                 meta[key] = (t_compile, err)
         for fn in fns.values():  # warm-up
@@ -213,23 +265,28 @@ def main(argv=None):
         t64 = thetas[64]
         fns[("np", "loop")] = lambda: [np_objective(th, S=S, **np_args) for th in t64[:k]]
         fns[("np", "batch")] = lambda: np_objective(t64, S=S, **np_args)
+        ticks0 = cpu_ticks()
         times = interleaved(fns, rounds=rounds, reps=reps)
+        steal = steal_share(ticks0, cpu_ticks())
         np_loop = k / times[("np", "loop")][0]
         np_batch = 64 / times[("np", "batch")][0]
-        for (pop, name_dt), (t_compile, err) in meta.items():
-            best, med = times[(pop, name_dt)]
-            row = dict(S=S, population=pop, dtype=name_dt, compile_s=t_compile,
+        for (pop, name_dt, n_dev), (t_compile, err) in meta.items():
+            best, med = times[(pop, name_dt, n_dev)]
+            row = dict(S=S, population=pop, dtype=name_dt, devices=n_dev, compile_s=t_compile,
                        jax_cand_per_s_best_round=pop / best, jax_cand_per_s_median_round=pop / med,
                        numpy_loop_cand_per_s=np_loop, numpy_batch_cand_per_s=np_batch,
                        speedup_vs_loop=(pop / best) / np_loop, speedup_vs_batch=(pop / best) / np_batch,
-                       max_rel_cost_diff_vs_numpy=err)
+                       max_rel_cost_diff_vs_numpy=err, steal_share_of_timing=steal)
             rows.append(row)
-            print(f"{S:5d} {pop:4d} {name_dt:>8} {t_compile:9.2f} {pop / best:9.0f} {pop / med:8.0f} "
+            label = name_dt if n_dev == 1 else f"{name_dt[5:]}x{n_dev}dev"
+            steal_txt = "n/a" if steal is None else f"{100 * steal:5.1f}%"
+            print(f"{S:5d} {pop:4d} {label:>8} {t_compile:9.2f} {pop / best:9.0f} {pop / med:8.0f} "
                   f"{np_loop:8.0f} {np_batch:8.0f} {row['speedup_vs_loop']:7.1f} "
-                  f"{row['speedup_vs_batch']:7.1f} {err:11.2e}", flush=True)
+                  f"{row['speedup_vs_batch']:7.1f} {err:11.2e} {steal_txt:>6}", flush=True)
     info = dict(track=name, n_control=spec.n_control, D=spec.size, cpus=os.cpu_count(),
                 loadavg_start=load_start, loadavg_end=os.getloadavg(), platform=platform.platform(),
-                jax=jax.__version__, backend=jax.default_backend(), reps_per_burst=reps,
+                jax=jax.__version__, backend=jax.default_backend(), jax_devices=len(devices),
+                reps_per_burst=reps,
                 rounds=rounds,
                 note="each round times a burst of calls of every variant in turn; best_round: the "
                      "round with the lowest median call time, median_round: the median round. The "

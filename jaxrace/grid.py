@@ -52,18 +52,25 @@ def bilinear(values, origin, resolution, xy):
     g = (jnp.asarray(xy) - jnp.asarray(origin)) / resolution
     gx = jnp.clip(g[..., 0], 0.0, nx - 1.0)
     gy = jnp.clip(g[..., 1], 0.0, ny - 1.0)
+    # the integer clip also maps a NaN coordinate to node 0, so every index below is in
+    # bounds and the gathers may skip their bounds handling (promise_in_bounds)
     ix = jnp.clip(jnp.floor(gx).astype(jnp.int32), 0, max(nx - 2, 0))
     iy = jnp.clip(jnp.floor(gy).astype(jnp.int32), 0, max(ny - 2, 0))
     fx = gx - ix
     fy = gy - iy
-    ix1 = jnp.minimum(ix + 1, nx - 1)
-    iy1 = jnp.minimum(iy + 1, ny - 1)
-    v00 = values[ix, iy]
-    v10 = values[ix1, iy]
-    v01 = values[ix, iy1]
-    v11 = values[ix1, iy1]
-    return ((1 - fx) * (1 - fy) * v00 + fx * (1 - fy) * v10
-            + (1 - fx) * fy * v01 + fx * fy * v11)
+    dx = 1 if nx > 1 else 0
+    dy = 1 if ny > 1 else 0
+    # 1-D gathers from the flattened grid: 1.3-1.5x faster on XLA:CPU than 2-D gathers
+    # with bounds handling (benchmarks/bench_objective.py, issue 3)
+    flat = values.reshape(-1)
+    k = ix * ny + iy
+
+    def at(offset):
+        return flat.at[k + offset].get(mode="promise_in_bounds")
+
+    v00, v01, v10, v11 = at(0), at(dy), at(dx * ny), at(dx * ny + dy)
+    return ((1 - fx) * ((1 - fy) * v00 + fy * v01)
+            + fx * ((1 - fy) * v10 + fy * v11))
 
 
 def grid_lookup(grid: Grid, xy):

@@ -17,10 +17,11 @@ jitted function, so it compiles once per (spec, S, population size, dtype).
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxrace import nurbs, timing
 from jaxrace.constraint_map import ConstraintMap, scale_at
@@ -203,3 +204,42 @@ def make_objective(spec: nurbs.NurbsSpec, n_samples: int, chunk: int = DEFAULT_C
         return jax.lax.map(one, tables, batch_size=chunk)
 
     return population_objective
+
+
+def shard_population(population_fn: Callable, devices: Sequence | None = None) -> Callable:
+    """Split the population axis of a population function over several devices.
+
+    Args:
+      population_fn: ``f(thetas (lambda, D), *args) -> pytree of (lambda, ...)``, e.g.
+        the result of ``make_objective``; the args are replicated on every device.
+      devices: the devices (default ``jax.devices()``). On CPU, JAX offers one device
+        unless ``jax.config.update("jax_num_cpu_devices", k)`` ran before its first use
+        (the ``jaxrace`` CLI and the benchmarks do that; a library never sets it).
+
+    Returns:
+      The same function, jittable (also inside CMA-ES scan blocks), that evaluates
+      lambda / k candidates on each of the k devices with ``shard_map``: XLA:CPU runs one
+      program on one core, so two CPU devices use both cores of a 2-core machine
+      (1.6-1.8x at lambda = 64, S = 1000). lambda not divisible by k is padded with
+      copies of the last candidate, whose results are dropped. With one device,
+      ``population_fn`` itself is returned.
+    """
+    devices = list(jax.devices() if devices is None else devices)
+    if len(devices) <= 1:
+        return population_fn
+    k = len(devices)
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("population",))
+    P = jax.sharding.PartitionSpec
+
+    def sharded(thetas, *args):
+        lam = thetas.shape[0]
+        pad = (-lam) % k
+        if pad:
+            thetas = jnp.concatenate([thetas, jnp.repeat(thetas[-1:], pad, axis=0)], axis=0)
+        fn = jax.shard_map(lambda th, *a: population_fn(th, *a), mesh=mesh,
+                           in_specs=(P("population"),) + (P(),) * len(args),
+                           out_specs=P("population"), check_vma=False)
+        out = fn(thetas, *args)
+        return jax.tree_util.tree_map(lambda x: x[:lam], out) if pad else out
+
+    return sharded

@@ -83,3 +83,21 @@ def test_changing_the_map_retraces_nothing():
     assert len(set(values)) == 4  # the new values were used, not baked-in constants
     with pytest.raises(ValueError, match="shape"):
         with_scale(cmap, np.ones((3, 3)))
+
+
+def test_bilinear_degenerate_grids_and_nan_points_stay_in_bounds():
+    """One-row/one-column grids and NaN points: the flat gathers must never read outside the
+    grid (they skip bounds handling), so these give the clamped value or NaN, never garbage."""
+    from jaxrace.grid import bilinear
+    row = np.array([[1.0, 2.0, 4.0]])                     # NX = 1
+    q = np.array([[0.0, 0.5], [5.0, 1.5], [-3.0, 9.0]])
+    np.testing.assert_allclose(np.asarray(bilinear(row, np.zeros(2), 1.0, q)), [1.5, 3.0, 4.0])
+    np.testing.assert_allclose(np.asarray(bilinear(row.T, np.zeros(2), 1.0, q[:, ::-1])), [1.5, 3.0, 4.0])
+    grid = np.arange(12.0).reshape(3, 4)
+    out = np.asarray(bilinear(grid, np.zeros(2), 0.5, np.array([[np.nan, 0.2], [0.5, 0.5]])))
+    assert np.isnan(out[0]) and out[1] == grid[1, 1]
+    # gradient w.r.t. the grid values (the gathers' transpose) equals the bilinear weights
+    g = jax.grad(lambda v: bilinear(v, jnp.zeros(2), 0.5, jnp.array([[0.25, 0.75]]))[0])(jnp.asarray(grid))
+    expect = np.zeros_like(grid)
+    expect[0, 1] = expect[0, 2] = expect[1, 1] = expect[1, 2] = 0.25
+    np.testing.assert_allclose(np.asarray(g), expect)

@@ -182,3 +182,46 @@ def test_objective_terms_match_timing_module():
                                                 jnp.asarray(origin), RES, params)[0])(
         jnp.asarray(circle_theta(R + 0.9)))
     assert np.all(np.isfinite(np.asarray(g))) and np.abs(np.asarray(g)).max() > 0
+
+
+def test_sharded_population_equals_one_device():
+    """shard_population over 2 CPU devices (a fresh process: the device count is fixed when
+    JAX starts) gives the costs of the one-device objective, also for an odd population."""
+    import os
+    import subprocess
+    import sys
+    import textwrap
+    from pathlib import Path
+
+    code = textwrap.dedent("""
+        import jax
+        jax.config.update("jax_num_cpu_devices", 2)
+        jax.config.update("jax_enable_x64", True)
+        import numpy as np, jax.numpy as jnp
+        from jaxrace import nurbs
+        from jaxrace.constraint_map import ConstraintMap
+        from jaxrace.objective import ObjectiveParams, make_objective, shard_population
+        from jaxrace.track import Track
+        assert len(jax.devices()) == 2
+        tr = Track.builtin("oval")
+        spec = nurbs.NurbsSpec(10, 3)
+        theta0 = np.asarray(nurbs.fit_to_centerline(np.asarray(tr.xy), spec))
+        cmap = ConstraintMap.create(tr)
+        cmap = cmap._replace(M=jnp.asarray(np.random.default_rng(0).uniform(0.5, 1.5, cmap.M.shape)))
+        f = make_objective(spec, 300)
+        sharded = jax.jit(shard_population(f))
+        args = (tr.sdf, tr.sdf_origin, tr.sdf_resolution, cmap, ObjectiveParams.create())
+        for lam in (8, 7):
+            th = theta0 + 0.05 * np.random.default_rng(lam).normal(size=(lam, theta0.size))
+            a, b = f(jnp.asarray(th), *args), sharded(jnp.asarray(th), *args)
+            assert b.cost.shape == (lam,), b.cost.shape
+            for x, y in zip(a, b):
+                np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-12, atol=0)
+        assert shard_population(f, jax.devices()[:1]) is f
+        print("OK")
+    """)
+    repo = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", code], cwd=repo, env=env, capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0 and "OK" in out.stdout, out.stderr[-3000:]
