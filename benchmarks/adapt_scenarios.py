@@ -78,8 +78,8 @@ def main() -> None:
     ap.add_argument("--scenarios", nargs="*", default=["two_patches", "low", "medium", "high"])
     ap.add_argument("--laps", type=int, default=10)
     ap.add_argument("--generations", type=int, default=300)
-    ap.add_argument("--limits", default="box", choices=["box", "ellipse"],
-                    help="acceleration limits of the planner (vehicle.limits)")
+    ap.add_argument("--limits", default="ellipse", choices=["box", "ellipse"],
+                    help="acceleration limits of the closed loop (adapt.limits)")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="config override, e.g. --set adapt.Q=0.005 (repeatable)")
     ap.add_argument("--tag", default="", help="suffix of the result files")
@@ -88,12 +88,12 @@ def main() -> None:
     tag = f"_{args.tag}" if args.tag else ""
     for name in args.maps:
         track = load_track(name)
-        overrides = {"vehicle": {"limits": args.limits},
+        overrides = {"adapt": {"limits": args.limits},
                      "optimizer": {"generations": args.generations,
                                    "n_control": n_control_for(track.length)}}
         config = load(None, parse_overrides(args.set, overrides))
         t0 = time.perf_counter()
-        static = optimize.optimize_raceline(track, config, progress=False)
+        static = optimize.optimize_raceline(track, adapt.loop_config(config), progress=False)
         static_wall = time.perf_counter() - t0
         print(f"{name}: static {static.lap_time:.3f} s in {static_wall:.0f} s", flush=True)
         for scen in args.scenarios:

@@ -44,7 +44,7 @@ def main() -> None:
     base = load(None, {"optimizer": {"n_control": 20, "n_samples": 500, "generations": 60,
                                      "polish_steps": 3000},
                        "adapt": {"generations_per_lap": 20}})
-    static = optimize.optimize_raceline(track, base)
+    static = optimize.optimize_raceline(track, adapt.loop_config(base))
     extent = np.array(track.sdf.shape) * track.sdf_resolution
     mus = {"high": 1.05, "low": 0.55}
     rows = []

@@ -59,7 +59,8 @@ def config_for(track, args):
     return load(None, {"vehicle": {"v_max": 10.0, "a_par": 5.0, "a_perp": 7.0, "margin": 0.3},
                        "optimizer": {"generations": args.generations,
                                      "n_control": int(max(16, round(track.length / 2.0)))},
-                       "adapt": {"laps": args.laps, "scenario": args.scenario}})
+                       # every column plans with the paper's box limits, the closed loop too
+                       "adapt": {"laps": args.laps, "scenario": args.scenario, "limits": "vehicle"}})
 
 
 def executed(ref, friction, track, config) -> dict:

@@ -13,6 +13,7 @@ A thin host loop over pure pieces:
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import sys
@@ -77,6 +78,15 @@ class AdaptResult(NamedTuple):
     static_lap_time: float
     paths: list
     references: list
+
+
+def loop_config(config: Config) -> Config:
+    """The config the closed loop plans with: ``vehicle.limits`` set from ``adapt.limits``
+    (unless that is "vehicle"). ``adapt`` and ``final_raceline`` apply it themselves."""
+    lim = config.adapt.limits
+    if lim == "vehicle" or lim == config.vehicle.limits:
+        return config
+    return dataclasses.replace(config, vehicle=dataclasses.replace(config.vehicle, limits=lim))
 
 
 def feedback_params(config: Config) -> feedback.FeedbackParams:
@@ -167,7 +177,7 @@ def arc_length_of(track, xy) -> np.ndarray:
 
 
 def learn_from_lap(cmap: ConstraintMap, ref: Reference, lap, config: Config, track=None,
-                   geometry=None):
+                   geometry=None, ceiling=None):
     """Blame regions + Kalman map update from one executed lap (numpy LapResult without batch axis).
 
     Args:
@@ -175,9 +185,11 @@ def learn_from_lap(cmap: ConstraintMap, ref: Reference, lap, config: Config, tra
         update falls back to the paper's disc).
       geometry: ``corridor_geometry(track, cmap)`` if already computed (it depends only on
         the track and the map grid).
+      ceiling: (NX, NY) failure ceilings (``feedback.failure_ceiling``) or None; used and
+        updated when ``config.adapt.failure_memory``.
 
     Returns:
-      (new ConstraintMap, cells updated).
+      (new ConstraintMap, cells updated, new ceiling (NX, NY) numpy, or None if none given).
     """
     a = config.adapt
     params = feedback_params(config)
@@ -200,13 +212,18 @@ def learn_from_lap(cmap: ConstraintMap, ref: Reference, lap, config: Config, tra
                                          jnp.asarray(arc_length_of(track, ref.xy), dtype),
                                          jnp.asarray(node_s, dtype), jnp.asarray(in_corridor),
                                          float(track.length), a.radius)
-    M, V, upd = feedback.map_update(jnp.asarray(cmap.M, dtype), jnp.asarray(cmap.V, dtype),
-                                    jnp.asarray(cmap.origin, dtype), float(cmap.resolution),
-                                    jnp.asarray(ref.xy), blamed.error, blamed.measured, a.radius,
-                                    params, feedback.window_halfwidth(a.radius, float(cmap.resolution)),
-                                    extra_negative=extra)
+    M_old = jnp.asarray(cmap.M, dtype)
+    M, V, upd, failed = feedback.map_update(M_old, jnp.asarray(cmap.V, dtype),
+                                            jnp.asarray(cmap.origin, dtype), float(cmap.resolution),
+                                            jnp.asarray(ref.xy), blamed.error, blamed.measured,
+                                            a.radius, params,
+                                            feedback.window_halfwidth(a.radius, float(cmap.resolution)),
+                                            extra_negative=extra)
+    if ceiling is not None and a.failure_memory:
+        ceiling = feedback.failure_ceiling(jnp.asarray(ceiling, dtype), M_old, failed, a.failure_margin)
+        M = feedback.cap_progress(M, M_old, ceiling)
     new = cmap._replace(M=jnp.asarray(M, cmap.M.dtype), V=jnp.asarray(V, cmap.V.dtype))
-    return new, int(np.sum(np.asarray(upd)))
+    return new, int(np.sum(np.asarray(upd))), (None if ceiling is None else np.asarray(ceiling))
 
 
 def _observed(cmap: ConstraintMap, V0: float, reduce) -> float:
@@ -242,9 +259,14 @@ def adapt(track, friction: Grid, config: Config | None = None, *, laps: int | No
     Returns:
       AdaptResult.
     """
-    config = config or Config()
+    config = loop_config(config or Config())
     stream = stream or sys.stderr
     a = config.adapt
+    if static is not None and static.config is not None \
+            and static.config.vehicle.limits != config.vehicle.limits:
+        raise ValueError(f"adapt: the static raceline was planned with {static.config.vehicle.limits!r} "
+                         f"limits, the loop plans with {config.vehicle.limits!r} (adapt.limits); "
+                         "optimise it with adapt.loop_config(config)")
     laps = a.laps if laps is None else int(laps)
     spec = optimize.spec_of(config)
     out = Path(out_dir) if out_dir is not None else None
@@ -252,12 +274,15 @@ def adapt(track, friction: Grid, config: Config | None = None, *, laps: int | No
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     cmap = optimize.default_map(track, config)
+    ceiling = np.full(cmap.M.shape, a.M_max)
     records, paths, refs = [], [], []
     start_lap = 1
     if resume and ckpt is not None and ckpt.is_file():
         z = np.load(ckpt, allow_pickle=False)
         theta = z["theta"]
         cmap = cmap._replace(M=jnp.asarray(z["M"]), V=jnp.asarray(z["V"]))
+        if "ceiling" in z.files:
+            ceiling = z["ceiling"]
         history = z["history"]
         feedback_start = int(z["feedback_start"])
         static_T = float(z["static_T"])
@@ -299,7 +324,7 @@ def adapt(track, friction: Grid, config: Config | None = None, *, laps: int | No
         lapres = drive_lap(ref, friction, track, config, seeds=a.sim_seeds, sim_config=scfg)
         first = jax.tree_util.tree_map(lambda x: x[0], lapres)
         valid = np.asarray(first.valid)
-        cmap, n_upd = learn_from_lap(cmap, ref, first, config, track, geometry)
+        cmap, n_upd, ceiling = learn_from_lap(cmap, ref, first, config, track, geometry, ceiling)
         # continue CMA-ES warm on the new map, then polish on it
         plan_map = planning_map(cmap, explore)
         args = optimize.objective_args(track, plan_map, config, dtype)
@@ -327,7 +352,7 @@ def adapt(track, friction: Grid, config: Config | None = None, *, laps: int | No
                   f"{', CRASH' if rec.crashed else ''}; map {rec.map_min:.2f}-{rec.map_max:.2f} "
                   f"({n_upd} cells); {time.perf_counter() - t0:.1f} s", file=stream, flush=True)
         if ckpt is not None:
-            state = {"theta": theta, "M": cmap.M, "V": cmap.V, "history": history,
+            state = {"theta": theta, "M": cmap.M, "V": cmap.V, "ceiling": ceiling, "history": history,
                      "feedback_start": feedback_start, "static_T": static_T,
                      "records": json.dumps([list(r) for r in records])}
             state.update({f"cma_{f}": getattr(cma_state, f) for f in cmaes.CMAState._fields})
@@ -341,7 +366,9 @@ def adapt(track, friction: Grid, config: Config | None = None, *, laps: int | No
 
 def final_raceline(result: AdaptResult, track, config: Config) -> optimize.RacelineResult:
     """The final adapted raceline as an ``optimize.RacelineResult`` (dense-checked on the learned map),
-    ready for ``optimize.write_outputs``."""
+    ready for ``optimize.write_outputs``. ``config`` as given to ``adapt`` (``loop_config``
+    is applied here too)."""
+    config = loop_config(config)
     cmap = result.constraint_map
     check = optimize.dense_check(result.theta, track, cmap, config)
     terms = optimize.terms_of(result.theta, track, cmap, config)

@@ -130,6 +130,18 @@ class AdaptConfig:
       gate_by_utilisation: scale positive errors by the share of its acceleration limits
         the reference used at each sample (``feedback.limit_utilisation``): only samples
         planned at the limit can prove that more grip is there.
+      limits: acceleration-limit model of the closed loop, static phase included:
+        "ellipse" (default: a tyre's combined limit, ``(a_par/A)^2 + (a_perp/B)^2 <= 1``),
+        "box" (the paper's separate bounds) or "vehicle" (``vehicle.limits``). The box
+        grants both limits at once (1.23x the lateral limit combined), so at grip near
+        the nominal limits corners where braking and turning overlap fail without any
+        tracking-error warning on the lap before; with the ellipse the error rises first.
+      failure_memory: a cell that received a conservative error is never raised again
+        above ``(1 - failure_margin)`` times the scale it was planned with on the failing
+        lap (a per-cell ceiling; each new failure lowers it). Without it the progressive
+        steps carry a lowered cell back over its true limit and the loop fails there
+        again every few laps.
+      failure_margin: share below the failing scale where that ceiling sits.
     """
 
     laps: int = 10
@@ -153,6 +165,9 @@ class AdaptConfig:
     error_form: str = "margin"
     spread: str = "corridor"
     gate_by_utilisation: bool = True
+    limits: str = "ellipse"
+    failure_memory: bool = True
+    failure_margin: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -239,6 +254,10 @@ def validate(config: Config, source: str = "config") -> Config:
         raise ConfigError(f"{source}: [adapt] error_form must be 'margin' or 'paper', got {ad.error_form!r}")
     if not ad.e_max >= ad.e_th:
         raise ConfigError(f"{source}: [adapt] e_max must be >= e_th, got {ad.e_max} < {ad.e_th}")
+    if ad.limits not in ("ellipse", "box", "vehicle"):
+        raise ConfigError(f"{source}: [adapt] limits must be 'ellipse', 'box' or 'vehicle', got {ad.limits!r}")
+    if not 0.0 <= ad.failure_margin < 1.0:
+        raise ConfigError(f"{source}: [adapt] failure_margin must be in [0, 1), got {ad.failure_margin}")
     if ad.spread not in ("corridor", "radius"):
         raise ConfigError(f"{source}: [adapt] spread must be 'corridor' or 'radius', got {ad.spread!r}")
     if ad.w_minus >= 0:

@@ -31,6 +31,9 @@ near those samples.
   sideways into cells still at the optimistic prior and fail again.
 * Kalman-like update of each measured cell: ``K = V / (V + R)``,
   ``M += K e`` (clipped to ``[M_min, M_max]``), ``V = (1 - K) V + Q``.
+* Failure memory (``failure_ceiling``, ``cap_progress``): a cell that failed keeps a
+  ceiling just below the scale it failed at, so that later progressive steps stop
+  there instead of crossing the same limit again.
 
 All functions are pure, jittable and work on arrays; no Python loop over samples.
 """
@@ -235,8 +238,23 @@ def corridor_errors(error, measured, point_s, node_s, node_in_corridor, length, 
     return e_neg.reshape(node_s.shape), jnp.any(hit, axis=0).reshape(node_s.shape)
 
 
+class MapUpdate(NamedTuple):
+    """Result of ``map_update``, all (NX, NY).
+
+    Attributes:
+      M: new scale factors; V: new variances.
+      updated: bool, cells the update touched.
+      failed: bool, cells whose measurement was conservative (a negative error).
+    """
+
+    M: jnp.ndarray
+    V: jnp.ndarray
+    updated: jnp.ndarray
+    failed: jnp.ndarray
+
+
 def map_update(M, V, origin, resolution, points, error, measured, radius, params: FeedbackParams,
-               halfwidth: int, extra_negative=None):
+               halfwidth: int, extra_negative=None) -> MapUpdate:
     """Kalman-like update of the constraint map from per-point errors.
 
     Args:
@@ -251,7 +269,7 @@ def map_update(M, V, origin, resolution, points, error, measured, radius, params
         elsewhere (``corridor_errors``), merged by the same most-negative rule.
 
     Returns:
-      (M_new, V_new, updated) with ``updated`` (NX, NY) bool.
+      MapUpdate (M_new, V_new, updated, failed).
     """
     nx, ny = M.shape
     g = (points - origin) / resolution
@@ -285,4 +303,23 @@ def map_update(M, V, origin, resolution, points, error, measured, radius, params
     step = gain * e_cell * jnp.where(e_cell > 0, jnp.maximum(M, 0.0) ** params.relative, 1.0)
     M_new = jnp.clip(M + step, params.M_min, params.M_max)                # M+ = M- + K e (M^r if e > 0)
     V_new = (1.0 - gain) * V + params.Q                                   # V+ = (1 - K) V- + Q
-    return (jnp.where(updated, M_new, M), jnp.where(updated, V_new, V), updated)
+    return MapUpdate(jnp.where(updated, M_new, M), jnp.where(updated, V_new, V), updated,
+                     updated & has_neg)
+
+
+def failure_ceiling(ceiling, M_planned, failed, margin):
+    """Per-cell ceiling after a lap: where a cell failed, ``min(ceiling, (1 - margin) M_planned)``.
+
+    Args:
+      ceiling: (NX, NY) current ceilings (``M_max`` where a cell never failed).
+      M_planned: (NX, NY) scale factors the failing lap was planned with.
+      failed: (NX, NY) bool, ``MapUpdate.failed``.
+      margin: share in [0, 1) below the failing scale.
+    """
+    return jnp.where(failed, jnp.minimum(ceiling, (1.0 - margin) * M_planned), ceiling)
+
+
+def cap_progress(M_new, M_old, ceiling):
+    """Progressive steps stop at the ceiling; conservative steps and cells already above it
+    (never raised further) are left as they are. All (NX, NY)."""
+    return jnp.where(M_new > M_old, jnp.minimum(M_new, jnp.maximum(ceiling, M_old)), M_new)

@@ -58,3 +58,18 @@ def test_resume_continues_where_it_stopped(track, tmp_path):
     assert b.laps[0] == a.laps[0]          # lap 1 restored from the checkpoint, not re-driven
     assert b.feedback_start == a.feedback_start
     np.testing.assert_array_equal(b.history[:len(a.history)], a.history)
+
+
+def test_loop_config_sets_the_limit_model_and_checks_the_static_phase(track):
+    """adapt.limits (default ellipse) decides the closed loop's limits; a static raceline
+    planned with other limits is refused with a clear message, not silently mixed."""
+    from types import SimpleNamespace
+
+    cfg = load(None, SMALL)
+    assert cfg.vehicle.limits == "box" and cfg.adapt.limits == "ellipse"
+    assert adapt.loop_config(cfg).vehicle.combined
+    keep = load(None, {"adapt": {"limits": "vehicle"}})
+    assert adapt.loop_config(keep) is keep
+    with pytest.raises(ValueError, match="planned with 'box' limits"):
+        adapt.adapt(track, friction(track, 1.0), cfg, laps=1, progress=False,
+                    static=SimpleNamespace(config=cfg))

@@ -93,7 +93,7 @@ def test_map_update_kalman_equations():
     err = np.array([-0.5, 0.2])
     p = fb.FeedbackParams(R=0.1, Q=0.01, M_min=0.1, M_max=2.0)
     radius = 0.3
-    M1, V1, upd = fb.map_update(M, V, origin, res, pts, err, np.array([True, True]), radius, p,
+    M1, V1, upd, _ = fb.map_update(M, V, origin, res, pts, err, np.array([True, True]), radius, p,
                                 fb.window_halfwidth(radius, res))
     # literal per-cell reference
     for ix in range(nx):
@@ -117,7 +117,7 @@ def test_repeated_updates_converge_variance():
     M = np.ones((3, 3)); V = np.full((3, 3), 1.0)
     pts = np.array([[0.25, 0.25]])
     for _ in range(60):
-        M, V, _ = fb.map_update(M, V, np.zeros(2), 0.25, pts, np.array([0.0]), np.array([True]),
+        M, V, _, _ = fb.map_update(M, V, np.zeros(2), 0.25, pts, np.array([0.0]), np.array([True]),
                                 0.01, p, 1)
     v = float(V[1, 1])
     assert v == pytest.approx(v * p.R / (v + p.R) + p.Q, rel=1e-9)
@@ -162,9 +162,9 @@ def test_corridor_spread_lowers_the_whole_cross_section():
     p = fb.FeedbackParams(R=0.05, Q=0.005)
     extra = fb.corridor_errors(err, meas, pts[:, 0], node_s, inside, 40.0, radius)
     M = np.ones((nx, ny)); V = np.full((nx, ny), 0.1)
-    M1, _, upd = fb.map_update(M, V, origin, res, pts, err, meas, radius, p,
+    M1, _, upd, _ = fb.map_update(M, V, origin, res, pts, err, meas, radius, p,
                                fb.window_halfwidth(radius, res), extra_negative=extra)
-    M0, _, _ = fb.map_update(M, V, origin, res, pts, err, meas, radius, p, fb.window_halfwidth(radius, res))
+    M0, _, _, _ = fb.map_update(M, V, origin, res, pts, err, meas, radius, p, fb.window_halfwidth(radius, res))
     far = (20, 0)                                    # node (5.0, -1.0): 1.75 m from the failure
     assert M0[far] == 1.0 and M1[far] == pytest.approx(1.0 + 0.1 / 0.15 * -0.8)
     assert M1[28, 0] == 1.0                          # s = 7 m: outside the band
@@ -210,5 +210,45 @@ def test_progressive_step_is_relative_to_M():
     for r, want in ((1.0, [0.2 + gain * 0.1 * 0.2, 1.0 + gain * 0.1, 0.2 - gain * 0.15]),
                     (0.0, [0.2 + gain * 0.1, 1.0 + gain * 0.1, 0.2 - gain * 0.15])):
         p = fb.FeedbackParams(R=0.05, M_min=0.0, relative=r)
-        M1, _, _ = fb.map_update(M, V, np.zeros(2), 0.25, pts, err, meas, 0.01, p, 1)
+        M1, _, _, _ = fb.map_update(M, V, np.zeros(2), 0.25, pts, err, meas, 0.01, p, 1)
         np.testing.assert_allclose(np.asarray(M1)[0], want, rtol=1e-12)
+
+
+def test_feedback_defaults_equal_the_config_defaults():
+    """FeedbackParams() (library default) and the [adapt] section default are one set of gains."""
+    from jaxrace.adapt import feedback_params
+    from jaxrace.config import Config
+    assert feedback_params(Config()) == fb.FeedbackParams()
+
+
+def test_failure_ceiling_stops_progress_below_the_failing_scale():
+    """Analytic case: a cell planned at 1.2 fails -> ceiling 0.95 * 1.2 = 1.14; a later
+    progressive step from 1.0 to 1.3 stops at 1.14, a conservative step is never capped,
+    and a second failure at 1.1 lowers the ceiling to 1.045. Cells that never failed keep
+    the initial ceiling (M_max) and move freely."""
+    ceiling = np.full((2, 2), 2.0)
+    planned = np.array([[1.2, 1.0], [1.0, 1.0]])
+    failed = np.array([[True, False], [False, False]])
+    c1 = np.asarray(fb.failure_ceiling(ceiling, planned, failed, 0.05))
+    np.testing.assert_allclose(c1, [[1.14, 2.0], [2.0, 2.0]], rtol=1e-12)
+    old = np.array([[1.0, 1.0], [1.0, 1.0]])
+    new = np.array([[1.3, 1.3], [0.7, 1.0]])
+    np.testing.assert_allclose(np.asarray(fb.cap_progress(new, old, c1)), [[1.14, 1.3], [0.7, 1.0]],
+                               rtol=1e-12)
+    # a cell already above its ceiling (lowered elsewhere) is not raised, nor pushed down
+    np.testing.assert_allclose(np.asarray(fb.cap_progress(np.array([1.5]), np.array([1.2]),
+                                                          np.array([1.0]))), [1.2])
+    c2 = np.asarray(fb.failure_ceiling(c1, np.array([[1.1, 1.0], [1.0, 1.0]]), failed, 0.05))
+    assert c2[0, 0] == pytest.approx(1.045, rel=1e-12) and c2[0, 1] == 2.0
+
+
+def test_map_update_reports_the_failed_cells():
+    """``failed`` is exactly the updated cells whose measurement was negative."""
+    M, V = np.ones((8, 8)), np.full((8, 8), 0.1)
+    pts = np.array([[0.5, 0.5], [1.5, 1.5]])
+    up = fb.map_update(M, V, np.zeros(2), 0.25, pts, np.array([-0.2, 0.05]), np.array([True, True]),
+                       0.3, fb.FeedbackParams(), fb.window_halfwidth(0.3, 0.25))
+    failed, updated, M1 = np.asarray(up.failed), np.asarray(up.updated), np.asarray(up.M)
+    assert failed.any() and (updated & ~failed).any()
+    assert np.all(M1[failed] < 1.0) and np.all(M1[updated & ~failed] > 1.0)
+    assert not np.any(failed & ~updated)
