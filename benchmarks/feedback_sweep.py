@@ -1,12 +1,13 @@
 """Sensitivity of the closed loop to the feedback gains (issue 7: justify the defaults).
 
 One static raceline (shared), then the adaptive loop for each setting, varied one at a time
-around the defaults of ``jaxrace.config.AdaptConfig``, on two grip cases the planner never
-sees: uniform high grip (mu = 1.05: the loop should speed up without leaving e_th) and
-uniform low grip (mu = 0.55: the static plan at 7 m/s^2 lateral slides; the loop must back
-off and stop crashing). Writes benchmarks/results/feedback_sweep.json and .md.
+around the defaults of ``jaxrace.config.AdaptConfig``, on three grip cases the planner never
+sees: uniform high grip (mu = 1.05: the loop should speed up without leaving e_th), medium
+grip (mu = 0.85: a little above the nominal plan; the loop must find where to stop) and
+low grip (mu = 0.55: the static plan at 7 m/s^2 lateral slides; the loop must back off and
+stop crashing). Writes benchmarks/results/feedback_sweep.json and .md.
 
-    python benchmarks/feedback_sweep.py [--track kidney] [--laps 6]
+    python benchmarks/feedback_sweep.py [--track kidney] [--laps 8] [--cases high medium low]
 """
 from __future__ import annotations
 
@@ -30,29 +31,43 @@ VARIATIONS = [("default", {}),
               ("w_plus", {"w_plus": 0.5}), ("w_plus", {"w_plus": 2.0}),
               ("w_minus", {"w_minus": -1.0}), ("w_minus", {"w_minus": -16.0}),
               ("R", {"R": 0.01}), ("R", {"R": 0.2}),
+              ("Q", {"Q": 0.0001}), ("Q", {"Q": 0.005}),
+              ("V0", {"V0": 0.02}), ("V0", {"V0": 0.5}),
               ("radius", {"radius": 0.25}), ("radius", {"radius": 1.0}),
+              ("map_resolution", {"map_resolution": 0.15}), ("map_resolution", {"map_resolution": 0.5}),
+              ("relative_progress", {"relative_progress": 0.0}),
+              ("failure_backoff", {"failure_backoff": 1.0}),
+              ("limits", {"limits": "box"}),
               ("error_form", {"error_form": "paper", "w_plus": 4.0})]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--track", default="kidney")
-    ap.add_argument("--laps", type=int, default=6)
-    ap.add_argument("--cases", nargs="*", default=["high", "low"])
+    ap.add_argument("--laps", type=int, default=8)
+    ap.add_argument("--cases", nargs="*", default=["high", "medium", "low"])
     args = ap.parse_args()
     track = Track.load(args.track)
     base = load(None, {"optimizer": {"n_control": 20, "n_samples": 500, "generations": 60,
                                      "polish_steps": 3000},
                        "adapt": {"generations_per_lap": 20}})
-    static = optimize.optimize_raceline(track, adapt.loop_config(base))
+    statics = {}  # one static raceline per limit model (the loop refuses a mismatched one)
+
+    def static_for(config):
+        lim = adapt.loop_config(config).vehicle.limits
+        if lim not in statics:
+            statics[lim] = optimize.optimize_raceline(track, adapt.loop_config(config))
+        return statics[lim]
+
     extent = np.array(track.sdf.shape) * track.sdf_resolution
-    mus = {"high": 1.05, "low": 0.55}
+    mus = {"high": 1.05, "medium": 0.85, "low": 0.55}
     rows = []
     for case in args.cases:
         fr = uniform_friction(mus[case], track.sdf_origin, extent, 0.5)
         for name, change in VARIATIONS:
             config = dataclasses.replace(base, adapt=dataclasses.replace(base.adapt, **change))
             t0 = time.perf_counter()
+            static = static_for(config)
             res = adapt.adapt(track, fr, config, laps=args.laps, static=static, progress=False)
             laps = res.laps
             done = [r.executed_lap_time for r in laps if math.isfinite(r.executed_lap_time)]
@@ -61,6 +76,7 @@ def main() -> None:
                        executed_s=[r.executed_lap_time for r in laps],
                        crashes=int(sum(r.crashed for r in laps)),
                        crash_laps=[r.lap for r in laps if r.crashed],
+                       crashes_last3=int(sum(r.crashed for r in laps[-3:])),
                        last_max_e_hat_m=laps[-1].max_e_hat,
                        last_lap_s=laps[-1].executed_lap_time,
                        best_lap_s=min(done) if done else math.inf,
@@ -70,10 +86,11 @@ def main() -> None:
     out = ROOT / "benchmarks" / "results"
     out.mkdir(parents=True, exist_ok=True)
     (out / "feedback_sweep.json").write_text(json.dumps(rows, indent=2))
-    lines = ["| case | change | crashes (laps) | last lap [s] | best lap [s] | last max e_hat [m] |",
-             "| --- | --- | --- | --- | --- | --- |"]
+    lines = ["| case | change | static lap [s] | crashes (laps) | last lap [s] | best lap [s] | last max e_hat [m] |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
-        lines.append(f"| {r['case']} (mu {r['mu']}) | {r['change'] or 'defaults'} | {r['crashes']} "
+        lines.append(f"| {r['case']} (mu {r['mu']}) | {r['change'] or 'defaults'} | "
+                     f"{r['static_lap_time_s']:.3f} | {r['crashes']} "
                      f"{r['crash_laps']} | {r['last_lap_s']:.3f} | {r['best_lap_s']:.3f} | "
                      f"{r['last_max_e_hat_m']:.3f} |")
     (out / "feedback_sweep.md").write_text("\n".join(lines) + "\n")

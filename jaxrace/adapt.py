@@ -177,7 +177,7 @@ def arc_length_of(track, xy) -> np.ndarray:
 
 
 def learn_from_lap(cmap: ConstraintMap, ref: Reference, lap, config: Config, track=None,
-                   geometry=None, ceiling=None):
+                   geometry=None, progress_scale: float = 1.0):
     """Blame regions + Kalman map update from one executed lap (numpy LapResult without batch axis).
 
     Args:
@@ -185,14 +185,15 @@ def learn_from_lap(cmap: ConstraintMap, ref: Reference, lap, config: Config, tra
         update falls back to the paper's disc).
       geometry: ``corridor_geometry(track, cmap)`` if already computed (it depends only on
         the track and the map grid).
-      ceiling: (NX, NY) failure ceilings (``feedback.failure_ceiling``) or None; used and
-        updated when ``config.adapt.failure_memory``.
+      progress_scale: multiplies ``w_plus`` (``adapt`` lowers it after failures,
+        ``config.adapt.failure_backoff``).
 
     Returns:
-      (new ConstraintMap, cells updated, new ceiling (NX, NY) numpy, or None if none given).
+      (new ConstraintMap, cells updated).
     """
     a = config.adapt
     params = feedback_params(config)
+    params = params._replace(w_plus=params.w_plus * float(progress_scale))
     k = ref.xy.shape[0]
     lap_len = float(np.sum(np.linalg.norm(np.diff(np.asarray(ref.xy), axis=0, append=np.asarray(ref.xy)[:1]), axis=1)))
     max_region = max(int(round(a.max_region / lap_len * k)), 1)
@@ -212,18 +213,14 @@ def learn_from_lap(cmap: ConstraintMap, ref: Reference, lap, config: Config, tra
                                          jnp.asarray(arc_length_of(track, ref.xy), dtype),
                                          jnp.asarray(node_s, dtype), jnp.asarray(in_corridor),
                                          float(track.length), a.radius)
-    M_old = jnp.asarray(cmap.M, dtype)
-    M, V, upd, failed = feedback.map_update(M_old, jnp.asarray(cmap.V, dtype),
-                                            jnp.asarray(cmap.origin, dtype), float(cmap.resolution),
-                                            jnp.asarray(ref.xy), blamed.error, blamed.measured,
-                                            a.radius, params,
-                                            feedback.window_halfwidth(a.radius, float(cmap.resolution)),
-                                            extra_negative=extra)
-    if ceiling is not None and a.failure_memory:
-        ceiling = feedback.failure_ceiling(jnp.asarray(ceiling, dtype), M_old, failed, a.failure_margin)
-        M = feedback.cap_progress(M, M_old, ceiling)
+    M, V, upd, _ = feedback.map_update(jnp.asarray(cmap.M, dtype), jnp.asarray(cmap.V, dtype),
+                                       jnp.asarray(cmap.origin, dtype), float(cmap.resolution),
+                                       jnp.asarray(ref.xy), blamed.error, blamed.measured,
+                                       a.radius, params,
+                                       feedback.window_halfwidth(a.radius, float(cmap.resolution)),
+                                       extra_negative=extra)
     new = cmap._replace(M=jnp.asarray(M, cmap.M.dtype), V=jnp.asarray(V, cmap.V.dtype))
-    return new, int(np.sum(np.asarray(upd))), (None if ceiling is None else np.asarray(ceiling))
+    return new, int(np.sum(np.asarray(upd)))
 
 
 def _observed(cmap: ConstraintMap, V0: float, reduce) -> float:
@@ -274,15 +271,15 @@ def adapt(track, friction: Grid, config: Config | None = None, *, laps: int | No
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     cmap = optimize.default_map(track, config)
-    ceiling = np.full(cmap.M.shape, a.M_max)
+    progress_scale = 1.0
     records, paths, refs = [], [], []
     start_lap = 1
     if resume and ckpt is not None and ckpt.is_file():
         z = np.load(ckpt, allow_pickle=False)
         theta = z["theta"]
         cmap = cmap._replace(M=jnp.asarray(z["M"]), V=jnp.asarray(z["V"]))
-        if "ceiling" in z.files:
-            ceiling = z["ceiling"]
+        if "progress_scale" in z.files:
+            progress_scale = float(z["progress_scale"])
         history = z["history"]
         feedback_start = int(z["feedback_start"])
         static_T = float(z["static_T"])
@@ -324,7 +321,10 @@ def adapt(track, friction: Grid, config: Config | None = None, *, laps: int | No
         lapres = drive_lap(ref, friction, track, config, seeds=a.sim_seeds, sim_config=scfg)
         first = jax.tree_util.tree_map(lambda x: x[0], lapres)
         valid = np.asarray(first.valid)
-        cmap, n_upd, ceiling = learn_from_lap(cmap, ref, first, config, track, geometry, ceiling)
+        cmap, n_upd = learn_from_lap(cmap, ref, first, config, track, geometry, progress_scale)
+        if bool(first.crashed) or (valid.any() and float(np.asarray(first.e_hat)[valid].max()) >= a.e_th):
+            # a failure anywhere: the grip is nearer than the progressive steps assumed
+            progress_scale *= a.failure_backoff
         # continue CMA-ES warm on the new map, then polish on it
         plan_map = planning_map(cmap, explore)
         args = optimize.objective_args(track, plan_map, config, dtype)
@@ -352,7 +352,8 @@ def adapt(track, friction: Grid, config: Config | None = None, *, laps: int | No
                   f"{', CRASH' if rec.crashed else ''}; map {rec.map_min:.2f}-{rec.map_max:.2f} "
                   f"({n_upd} cells); {time.perf_counter() - t0:.1f} s", file=stream, flush=True)
         if ckpt is not None:
-            state = {"theta": theta, "M": cmap.M, "V": cmap.V, "ceiling": ceiling, "history": history,
+            state = {"theta": theta, "M": cmap.M, "V": cmap.V,
+                     "progress_scale": progress_scale, "history": history,
                      "feedback_start": feedback_start, "static_T": static_T,
                      "records": json.dumps([list(r) for r in records])}
             state.update({f"cma_{f}": getattr(cma_state, f) for f in cmaes.CMAState._fields})

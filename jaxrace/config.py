@@ -136,12 +136,10 @@ class AdaptConfig:
         grants both limits at once (1.23x the lateral limit combined), so at grip near
         the nominal limits corners where braking and turning overlap fail without any
         tracking-error warning on the lap before; with the ellipse the error rises first.
-      failure_memory: a cell that received a conservative error is never raised again
-        above ``(1 - failure_margin)`` times the scale it was planned with on the failing
-        lap (a per-cell ceiling; each new failure lowers it). Without it the progressive
-        steps carry a lowered cell back over its true limit and the loop fails there
-        again every few laps.
-      failure_margin: share below the failing scale where that ceiling sits.
+      failure_backoff: after a lap that crashed or reached ``e_th`` anywhere, the gain of
+        all later progressive steps is multiplied by this (1: off). Under uniform grip all
+        corners near the limit rise together; lowering only the one that failed lets the
+        next one cross a lap later, so without it medium grip crashed on alternate laps.
     """
 
     laps: int = 10
@@ -166,8 +164,7 @@ class AdaptConfig:
     spread: str = "corridor"
     gate_by_utilisation: bool = True
     limits: str = "ellipse"
-    failure_memory: bool = True
-    failure_margin: float = 0.05
+    failure_backoff: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -256,8 +253,8 @@ def validate(config: Config, source: str = "config") -> Config:
         raise ConfigError(f"{source}: [adapt] e_max must be >= e_th, got {ad.e_max} < {ad.e_th}")
     if ad.limits not in ("ellipse", "box", "vehicle"):
         raise ConfigError(f"{source}: [adapt] limits must be 'ellipse', 'box' or 'vehicle', got {ad.limits!r}")
-    if not 0.0 <= ad.failure_margin < 1.0:
-        raise ConfigError(f"{source}: [adapt] failure_margin must be in [0, 1), got {ad.failure_margin}")
+    if not 0.0 < ad.failure_backoff <= 1.0:
+        raise ConfigError(f"{source}: [adapt] failure_backoff must be in (0, 1], got {ad.failure_backoff}")
     if ad.spread not in ("corridor", "radius"):
         raise ConfigError(f"{source}: [adapt] spread must be 'corridor' or 'radius', got {ad.spread!r}")
     if ad.w_minus >= 0:

@@ -31,9 +31,6 @@ near those samples.
   sideways into cells still at the optimistic prior and fail again.
 * Kalman-like update of each measured cell: ``K = V / (V + R)``,
   ``M += K e`` (clipped to ``[M_min, M_max]``), ``V = (1 - K) V + Q``.
-* Failure memory (``failure_ceiling``, ``cap_progress``): a cell that failed keeps a
-  ceiling just below the scale it failed at, so that later progressive steps stop
-  there instead of crossing the same limit again.
 
 All functions are pure, jittable and work on arrays; no Python loop over samples.
 """
@@ -306,20 +303,3 @@ def map_update(M, V, origin, resolution, points, error, measured, radius, params
     return MapUpdate(jnp.where(updated, M_new, M), jnp.where(updated, V_new, V), updated,
                      updated & has_neg)
 
-
-def failure_ceiling(ceiling, M_planned, failed, margin):
-    """Per-cell ceiling after a lap: where a cell failed, ``min(ceiling, (1 - margin) M_planned)``.
-
-    Args:
-      ceiling: (NX, NY) current ceilings (``M_max`` where a cell never failed).
-      M_planned: (NX, NY) scale factors the failing lap was planned with.
-      failed: (NX, NY) bool, ``MapUpdate.failed``.
-      margin: share in [0, 1) below the failing scale.
-    """
-    return jnp.where(failed, jnp.minimum(ceiling, (1.0 - margin) * M_planned), ceiling)
-
-
-def cap_progress(M_new, M_old, ceiling):
-    """Progressive steps stop at the ceiling; conservative steps and cells already above it
-    (never raised further) are left as they are. All (NX, NY)."""
-    return jnp.where(M_new > M_old, jnp.minimum(M_new, jnp.maximum(ceiling, M_old)), M_new)

@@ -26,9 +26,12 @@ def test_low_grip_lowers_the_map_where_the_car_slid(track, tmp_path):
     """Grip of 0.5 g (4.9 m/s^2) under a plan at 7 m/s^2 lateral: the first lap slides
     (large e_hat or a crash) and the map falls below 1 on the path driven before it."""
     config = load(None, SMALL)
-    res = adapt.adapt(track, friction(track, 0.5), config, laps=1, progress=False)
+    res = adapt.adapt(track, friction(track, 0.5), config, laps=1, progress=False, out_dir=tmp_path)
     first = res.laps[0]
     assert first.crashed or first.max_e_hat >= config.adapt.e_th
+    # the failure halved the gain of all later progressive steps (failure_backoff)
+    z = np.load(tmp_path / "adapt_checkpoint.npz")
+    assert float(z["progress_scale"]) == config.adapt.failure_backoff == 0.5
     assert first.map_min < 1.0
     # the last metre driven before the lap ended lies in cells that were lowered
     path = res.paths[0]

@@ -221,27 +221,6 @@ def test_feedback_defaults_equal_the_config_defaults():
     assert feedback_params(Config()) == fb.FeedbackParams()
 
 
-def test_failure_ceiling_stops_progress_below_the_failing_scale():
-    """Analytic case: a cell planned at 1.2 fails -> ceiling 0.95 * 1.2 = 1.14; a later
-    progressive step from 1.0 to 1.3 stops at 1.14, a conservative step is never capped,
-    and a second failure at 1.1 lowers the ceiling to 1.045. Cells that never failed keep
-    the initial ceiling (M_max) and move freely."""
-    ceiling = np.full((2, 2), 2.0)
-    planned = np.array([[1.2, 1.0], [1.0, 1.0]])
-    failed = np.array([[True, False], [False, False]])
-    c1 = np.asarray(fb.failure_ceiling(ceiling, planned, failed, 0.05))
-    np.testing.assert_allclose(c1, [[1.14, 2.0], [2.0, 2.0]], rtol=1e-12)
-    old = np.array([[1.0, 1.0], [1.0, 1.0]])
-    new = np.array([[1.3, 1.3], [0.7, 1.0]])
-    np.testing.assert_allclose(np.asarray(fb.cap_progress(new, old, c1)), [[1.14, 1.3], [0.7, 1.0]],
-                               rtol=1e-12)
-    # a cell already above its ceiling (lowered elsewhere) is not raised, nor pushed down
-    np.testing.assert_allclose(np.asarray(fb.cap_progress(np.array([1.5]), np.array([1.2]),
-                                                          np.array([1.0]))), [1.2])
-    c2 = np.asarray(fb.failure_ceiling(c1, np.array([[1.1, 1.0], [1.0, 1.0]]), failed, 0.05))
-    assert c2[0, 0] == pytest.approx(1.045, rel=1e-12) and c2[0, 1] == 2.0
-
-
 def test_map_update_reports_the_failed_cells():
     """``failed`` is exactly the updated cells whose measurement was negative."""
     M, V = np.ones((8, 8)), np.full((8, 8), 0.1)
