@@ -50,7 +50,7 @@ def main() -> None:
         t0 = time.perf_counter()
         result = optimize.optimize_raceline(track, config)
         wall = time.perf_counter() - t0
-        info = optimize.write_outputs(result, track, Path(args.out) / name)
+        optimize.write_outputs(result, track, Path(args.out) / name)
         t0 = time.perf_counter()
         ocp = mintime(track, margin=0.3, walls="sdf", kappa_max=config.vehicle.kappa_max)
         ocp_wall = time.perf_counter() - t0

@@ -302,4 +302,3 @@ def map_update(M, V, origin, resolution, points, error, measured, radius, params
     V_new = (1.0 - gain) * V + params.Q                                   # V+ = (1 - K) V- + Q
     return MapUpdate(jnp.where(updated, M_new, M), jnp.where(updated, V_new, V), updated,
                      updated & has_neg)
-

@@ -60,8 +60,8 @@ def bilinear(values, origin, resolution, xy):
     fy = gy - iy
     dx = 1 if nx > 1 else 0
     dy = 1 if ny > 1 else 0
-    # 1-D gathers from the flattened grid: 1.3-1.5x faster on XLA:CPU than 2-D gathers
-    # with bounds handling (benchmarks/bench_objective.py, issue 3)
+    # 1-D gathers from the flattened grid: the whole objective ran 1.2-1.3x faster on
+    # XLA:CPU than with 2-D gathers and their bounds handling (issue 3)
     flat = values.reshape(-1)
     k = ix * ny + iy
 

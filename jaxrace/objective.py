@@ -214,13 +214,13 @@ def shard_population(population_fn: Callable, devices: Sequence | None = None) -
         the result of ``make_objective``; the args are replicated on every device.
       devices: the devices (default ``jax.devices()``). On CPU, JAX offers one device
         unless ``jax.config.update("jax_num_cpu_devices", k)`` ran before its first use
-        (the ``jaxrace`` CLI and the benchmarks do that; a library never sets it).
+        (``benchmarks/bench_objective.py`` does; the library never sets it).
 
     Returns:
       The same function, jittable (also inside CMA-ES scan blocks), that evaluates
       lambda / k candidates on each of the k devices with ``shard_map``: XLA:CPU runs one
       program on one core, so two CPU devices use both cores of a 2-core machine
-      (1.6-1.8x at lambda = 64, S = 1000). lambda not divisible by k is padded with
+      (S = 1000: 1.3x at lambda = 64, 1.8x at lambda = 256). lambda not divisible by k is padded with
       copies of the last candidate, whose results are dropped. With one device,
       ``population_fn`` itself is returned.
     """
