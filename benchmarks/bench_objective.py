@@ -238,7 +238,7 @@ def main(argv=None):
             for dtype, n_dev in variants:
                 f = make_objective(spec, S)
                 if n_dev > 1:
-                    f = jax.jit(shard_population(f, devices[:n_dev]))
+                    f = shard_population(f, devices[:n_dev])
                 cast = lambda a, dt=dtype: jnp.asarray(a, dt)  # noqa: E731
                 jargs = (cast(thetas64), cast(sdf), cast(sdf_origin), cast(sdf_res),
                          jax.tree_util.tree_map(cast, cmap), jax.tree_util.tree_map(cast, params))

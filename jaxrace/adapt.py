@@ -321,8 +321,9 @@ def adapt(track, friction: Grid, config: Config | None = None, *, laps: int | No
         lapres = drive_lap(ref, friction, track, config, seeds=a.sim_seeds, sim_config=scfg)
         first = jax.tree_util.tree_map(lambda x: x[0], lapres)
         valid = np.asarray(first.valid)
+        e = np.asarray(first.e_hat)[valid]
         cmap, n_upd = learn_from_lap(cmap, ref, first, config, track, geometry, progress_scale)
-        if bool(first.crashed) or (valid.any() and float(np.asarray(first.e_hat)[valid].max()) >= a.e_th):
+        if bool(first.crashed) or (e.size and float(e.max()) >= a.e_th):
             # a failure anywhere: the grip is nearer than the progressive steps assumed
             progress_scale *= a.failure_backoff
         # continue CMA-ES warm on the new map, then polish on it
@@ -335,7 +336,6 @@ def adapt(track, friction: Grid, config: Config | None = None, *, laps: int | No
         cma_state = res.state
         theta = optimize.polish(np.asarray(res.best_x), track, plan_map, config, steps=a.polish_steps)
         history = np.concatenate([history, np.asarray(res.history)])
-        e = np.asarray(first.e_hat)[valid]
         rec = LapRecord(lap=lap_no, planned_lap_time=float(ref.T),
                         executed_lap_time=float(first.lap_time) if bool(first.lap_completed) else math.inf,
                         max_e_hat=float(e.max()) if e.size else math.nan,

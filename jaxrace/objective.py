@@ -217,7 +217,8 @@ def shard_population(population_fn: Callable, devices: Sequence | None = None) -
         (``benchmarks/bench_objective.py`` does; the library never sets it).
 
     Returns:
-      The same function, jittable (also inside CMA-ES scan blocks), that evaluates
+      The same function, jitted (and usable inside other jitted code, e.g. CMA-ES scan
+      blocks), that evaluates
       lambda / k candidates on each of the k devices with ``shard_map``: XLA:CPU runs one
       program on one core, so two CPU devices use both cores of a 2-core machine
       (S = 1000: 1.3x at lambda = 64, 1.8x at lambda = 256). lambda not divisible by k is padded with
@@ -242,4 +243,4 @@ def shard_population(population_fn: Callable, devices: Sequence | None = None) -
         out = fn(thetas, *args)
         return jax.tree_util.tree_map(lambda x: x[:lam], out) if pad else out
 
-    return sharded
+    return jax.jit(sharded)

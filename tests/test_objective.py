@@ -209,7 +209,7 @@ def test_sharded_population_equals_one_device():
         cmap = ConstraintMap.create(tr)
         cmap = cmap._replace(M=jnp.asarray(np.random.default_rng(0).uniform(0.5, 1.5, cmap.M.shape)))
         f = make_objective(spec, 300)
-        sharded = jax.jit(shard_population(f))
+        sharded = shard_population(f)
         args = (tr.sdf, tr.sdf_origin, tr.sdf_resolution, cmap, ObjectiveParams.create())
         for lam in (8, 7):
             th = theta0 + 0.05 * np.random.default_rng(lam).normal(size=(lam, theta0.size))
