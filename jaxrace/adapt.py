@@ -189,7 +189,9 @@ def learn_from_lap(cmap: ConstraintMap, ref: Reference, lap, config: Config, tra
         ``config.adapt.failure_backoff``).
 
     Returns:
-      (new ConstraintMap, cells updated).
+      (new ConstraintMap, cells updated, failed): ``failed`` is True where any executed
+      sample got a conservative (negative) modulated error, i.e. it reached ``e_th`` or
+      ended the lap in a crash (``feedback.blame``'s rule, the trigger of the back-off).
     """
     a = config.adapt
     params = feedback_params(config)
@@ -220,7 +222,8 @@ def learn_from_lap(cmap: ConstraintMap, ref: Reference, lap, config: Config, tra
                                        feedback.window_halfwidth(a.radius, float(cmap.resolution)),
                                        extra_negative=extra)
     new = cmap._replace(M=jnp.asarray(M, cmap.M.dtype), V=jnp.asarray(V, cmap.V.dtype))
-    return new, int(np.sum(np.asarray(upd)))
+    failed = bool(np.any(np.asarray(blamed.modulated)[np.asarray(lap.valid)] < 0))
+    return new, int(np.sum(np.asarray(upd))), failed
 
 
 def _observed(cmap: ConstraintMap, V0: float, reduce) -> float:
@@ -321,10 +324,9 @@ def adapt(track, friction: Grid, config: Config | None = None, *, laps: int | No
         lapres = drive_lap(ref, friction, track, config, seeds=a.sim_seeds, sim_config=scfg)
         first = jax.tree_util.tree_map(lambda x: x[0], lapres)
         valid = np.asarray(first.valid)
-        e = np.asarray(first.e_hat)[valid]
-        cmap, n_upd = learn_from_lap(cmap, ref, first, config, track, geometry, progress_scale)
-        if bool(first.crashed) or (e.size and float(e.max()) >= a.e_th):
-            # a failure anywhere: the grip is nearer than the progressive steps assumed
+        cmap, n_upd, failed = learn_from_lap(cmap, ref, first, config, track, geometry,
+                                             progress_scale)
+        if failed:  # anywhere on the lap: the grip is nearer than the progressive steps assumed
             progress_scale *= a.failure_backoff
         # continue CMA-ES warm on the new map, then polish on it
         plan_map = planning_map(cmap, explore)
@@ -336,6 +338,7 @@ def adapt(track, friction: Grid, config: Config | None = None, *, laps: int | No
         cma_state = res.state
         theta = optimize.polish(np.asarray(res.best_x), track, plan_map, config, steps=a.polish_steps)
         history = np.concatenate([history, np.asarray(res.history)])
+        e = np.asarray(first.e_hat)[valid]
         rec = LapRecord(lap=lap_no, planned_lap_time=float(ref.T),
                         executed_lap_time=float(first.lap_time) if bool(first.lap_completed) else math.inf,
                         max_e_hat=float(e.max()) if e.size else math.nan,

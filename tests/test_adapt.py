@@ -60,6 +60,9 @@ def test_resume_continues_where_it_stopped(track, tmp_path):
     assert len(b.laps) == 2
     assert b.laps[0] == a.laps[0]          # lap 1 restored from the checkpoint, not re-driven
     assert b.feedback_start == a.feedback_start
+    # clean laps (no e_hat >= e_th, no crash) leave the progressive gain untouched
+    assert all(not r.crashed and r.max_e_hat < config.adapt.e_th for r in b.laps)
+    assert float(np.load(tmp_path / "adapt_checkpoint.npz")["progress_scale"]) == 1.0
     np.testing.assert_array_equal(b.history[:len(a.history)], a.history)
 
 
