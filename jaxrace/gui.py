@@ -24,72 +24,37 @@ curve, sampled densely at the same ``u``, onto the new breakpoints: with a break
 inserted the old curve lies in the new space and the fit is exact (the parametrisation
 ``u = t / T``, hence the speed profile and lap time, is kept); with one removed it is
 the closest curve with ``n - 1`` control points.
+
+Modules: the worker side is ``jaxrace.gui_worker`` (:class:`GuiUpdate`), the drawing
+``jaxrace.gui_figure``; :class:`RacelineGUI` mixes both in, and their names are
+importable from here too.
 """
 from __future__ import annotations
 
 import dataclasses
-import functools
+import functools  # noqa: F401  (importable from here, as before the split)
 import queue
 import threading
 import time
 from pathlib import Path
-from typing import NamedTuple
+from typing import NamedTuple  # noqa: F401
 
-import jax
-import jax.numpy as jnp
+import jax  # noqa: F401
+import jax.numpy as jnp  # noqa: F401
 import numpy as np
 
-from jaxrace import cmaes, export, nurbs, optimize, timing
-from jaxrace.problem import RacelineProblem, map_limits, nominal_map, terms as problem_terms
+from jaxrace import cmaes, export, nurbs, optimize, timing  # noqa: F401
+from jaxrace.problem import RacelineProblem, map_limits, nominal_map, terms as problem_terms  # noqa: F401
 from jaxrace.config import Config
-from jaxrace.constraint_map import ConstraintMap, limits_at
+from jaxrace.constraint_map import ConstraintMap, limits_at  # noqa: F401
 from jaxrace.edit import (FIT_SAMPLES_PER_POINT, insert_control_point,  # noqa: F401
                           nearest_edge, refit, remove_control_point)
-
-#: Samples of the drawn raceline and speed profile.
-VIEW_SAMPLES = 1000
+from jaxrace.gui_figure import VIEW_SAMPLES, GuiFigure, _view  # noqa: F401
+from jaxrace.gui_worker import GuiUpdate, GuiWorker
 
 
 class GuiBusy(RuntimeError):
     """An edit was requested while the optimiser or the polish is running."""
-
-
-class GuiUpdate(NamedTuple):
-    """A message from the worker to the main thread.
-
-    Attributes:
-      kind: "progress" (after a CMA-ES block or polish stage), "done" or "error".
-      theta: (4n,) best parameters so far (None for "error").
-      generation: total CMA-ES generations of the GUI session after this update.
-      lap_time: lap time of theta at the optimiser's samples [s]; cost: its penalised cost [s].
-      source: "cma" or "polish".
-      message: status line.
-      time: ``time.monotonic()`` when the worker emitted it [s].
-    """
-
-    kind: str
-    theta: np.ndarray | None
-    generation: int
-    lap_time: float
-    cost: float
-    source: str
-    message: str
-    time: float
-
-
-# ----------------------------------------------------------------------------- control-net edits
-
-
-
-# ----------------------------------------------------------------------------- view data
-
-@functools.partial(jax.jit, static_argnums=(1, 2))
-def _view(theta, spec: nurbs.NurbsSpec, n_samples: int, cmap: ConstraintMap, v_max, T):
-    """Curve (S, 2), speed (S,) at lap time T, |c'| (S,) and control points (n, 2) of theta."""
-    cs = nurbs.evaluate(theta, spec, n_samples)
-    a_par, a_perp = map_limits(cmap, cs.c)
-    prof = timing.profiles(cs.d1, cs.d2, a_par, a_perp, v_max, T=T)
-    return cs.c, prof.v, jnp.linalg.norm(cs.d1, axis=-1), nurbs.control_net(theta, spec).P
 
 
 def with_n_control(config: Config, n: int) -> Config:
@@ -99,7 +64,7 @@ def with_n_control(config: Config, n: int) -> Config:
 
 # ----------------------------------------------------------------------------- the GUI
 
-class RacelineGUI:
+class RacelineGUI(GuiWorker, GuiFigure):
     """Raceline editor/optimiser window (all state and logic; the widgets only call methods).
 
     Args:
@@ -181,81 +146,6 @@ class RacelineGUI:
     def _check_idle(self, what: str) -> None:
         if self.busy:
             raise GuiBusy(f"{what}: the optimiser is running (press Stop first)")
-
-    # ------------------------------------------------------------------ worker side
-    def _cma_work(self, theta, config: Config, generations: int, seed: int, base: int, emit):
-        """CMA-ES from theta; emits a progress update per block. Touches no GUI state."""
-        o = config.optimizer
-        problem = self.problem(config)
-        t0 = time.perf_counter()
-
-        def callback(progress: cmaes.Progress):
-            g = int(np.asarray(progress.state.generation))
-            terms = self._terms(progress.best_x, config)
-            rate = g / max(time.perf_counter() - t0, 1e-9)
-            emit(GuiUpdate("progress", np.asarray(progress.best_x, np.float64), base + g,
-                           terms["T"], terms["cost"], "cma",
-                           f"CMA-ES generation {g}/{generations} ({rate:.0f} gen/s)",
-                           time.monotonic()))
-            return self._stop.is_set()  # read after the update: Stop ends the run within a block
-
-        res = cmaes.run(problem.cost_fn(), theta, o.sigma0,
-                        objective_args=problem.objective_args(self.cmap), callback=callback,
-                        **optimize.cma_options(problem, generations, seed))
-        best = np.asarray(res.best_x, np.float64)
-        terms = self._terms(best, config)
-        how = "stopped" if res.stop_reason == "callback" else f"done ({res.stop_reason})"
-        emit(GuiUpdate("done", best, base + int(res.generations), terms["T"], terms["cost"], "cma",
-                       f"CMA-ES {how} after {int(res.generations)} generations, "
-                       f"{time.perf_counter() - t0:.1f} s", time.monotonic()))
-
-    def _polish_work(self, theta, config: Config, steps: int, base: int, emit):
-        """optax polish stage by stage (``optimize.POLISH_SCHEDULE``), an update after each.
-
-        Each stage is ``optimize.polish`` with that one stage; the next starts from the best
-        point so far, and Stop takes effect between stages.
-        """
-        schedule = optimize.POLISH_SCHEDULE
-        per_stage = max(steps // len(schedule), 1)
-        current = np.asarray(theta, np.float64)
-        t0 = time.perf_counter()
-        done = 0
-        for k, stage in enumerate(schedule):
-            if self._stop.is_set():
-                break
-            current = optimize.polish(self.problem(config), current, self.cmap, steps=per_stage,
-                                      schedule=(stage,))
-            done += per_stage
-            terms = self._terms(current, config)
-            emit(GuiUpdate("progress", current, base, terms["T"], terms["cost"], "polish",
-                           f"polish stage {k + 1}/{len(schedule)} ({done} Adam steps)",
-                           time.monotonic()))
-        terms = self._terms(current, config)
-        emit(GuiUpdate("done", current, base, terms["T"], terms["cost"], "polish",
-                       f"polish: {done} Adam steps, {time.perf_counter() - t0:.1f} s",
-                       time.monotonic()))
-
-    def _guarded(self, work, *args):
-        """Run ``work(*args, emit)`` in the worker; report an exception as an "error" update."""
-        try:
-            work(*args, self._queue.put)
-        except Exception as err:  # shown in the status line instead of killing the thread silently
-            self._queue.put(GuiUpdate("error", None, 0, float("nan"), float("nan"), "",
-                                      f"{type(err).__name__}: {err}", time.monotonic()))
-
-    def _start(self, what: str, work, args, blocking: bool) -> None:
-        self._check_idle(what)
-        self._stop.clear()
-        if blocking:
-            def emit(update):
-                self._apply(update)
-                self.redraw()
-                self._flush()
-            work(*args, emit)
-            return
-        self._thread = threading.Thread(target=self._guarded, args=(work,) + tuple(args),
-                                        name="jaxrace-gui-worker", daemon=True)
-        self._thread.start()
 
     # ------------------------------------------------------------------ main-thread side
     def _apply(self, update: GuiUpdate) -> None:
@@ -387,147 +277,6 @@ class RacelineGUI:
             self._timer.stop()
         import matplotlib.pyplot as plt
         plt.close(self.fig)
-
-    # ------------------------------------------------------------------ drawing
-    def _build_figure(self, fig, widgets: bool) -> None:
-        from matplotlib.collections import LineCollection
-
-        from jaxrace.plots import plot_track
-
-        if fig is None:
-            import matplotlib.pyplot as plt
-            fig = plt.figure(figsize=(15, 8.6))
-        self.fig = fig
-        fig.patch.set_facecolor("white")
-        self.ax = fig.add_axes((0.045, 0.13, 0.53, 0.79))
-        plot_track(self.track, self.ax, title="")
-        self.ax.grid(alpha=0.15)
-        self._lc = LineCollection([], cmap="turbo", linewidths=3.0, zorder=6, label="raceline")
-        self.ax.add_collection(self._lc)
-        (self._poly,) = self.ax.plot([], [], "--", color="tab:orange", lw=0.9, alpha=0.8, zorder=7)
-        (self._pts,) = self.ax.plot([], [], "o", ms=6.5, mfc="white", mec="tab:orange", mew=1.8,
-                                    zorder=8, label="control points")
-        handles, labels = self.ax.get_legend_handles_labels()
-        self.ax.legend(handles, labels, loc="best", fontsize=8, framealpha=0.85)
-        from mpl_toolkits.axes_grid1 import make_axes_locatable
-
-        # a divider keeps the colour bar beside the equal-aspect track box, whatever its shape
-        self._cax = make_axes_locatable(self.ax).append_axes("right", size="2.5%", pad=0.12)
-        self._cbar = fig.colorbar(self._lc, cax=self._cax)
-        self._cbar.set_label("speed [m/s]")
-
-        self.ax_hist = fig.add_axes((0.68, 0.585, 0.3, 0.335))
-        self.ax_hist.set_title("lap time over generations", fontsize=10)
-        self.ax_hist.set_xlabel("generation")
-        self.ax_hist.set_ylabel("lap time [s]")
-        self.ax_hist.grid(alpha=0.3)
-        self.ax_hist.axhline(self.initial_lap_time, color="0.5", ls=":", lw=1, label="initial")
-        (self._h_cma,) = self.ax_hist.plot([], [], "-o", ms=3, color="tab:blue", label="CMA-ES")
-        (self._h_pol,) = self.ax_hist.plot([], [], "D", ms=5, color="tab:red", label="polish")
-        self.ax_hist.legend(loc="upper right", fontsize=8)
-
-        self.ax_v = fig.add_axes((0.68, 0.13, 0.3, 0.335))
-        self.ax_v.set_title("speed profile", fontsize=10)
-        self.ax_v.set_xlabel("s [m]")
-        self.ax_v.set_ylabel("v [m/s]")
-        self.ax_v.grid(alpha=0.3)
-        self.ax_v.axhline(self.config0.vehicle.v_max, color="k", ls="--", lw=0.8, label="v_max")
-        (self._v_line,) = self.ax_v.plot([], [], color="tab:blue", lw=1.5, label="v")
-        self.ax_v.legend(loc="lower right", fontsize=8)
-
-        self._status_text = fig.text(0.56, 0.045, "", fontsize=9, va="center", color="0.2",
-                                     wrap=True)
-        fig.text(0.045, 0.965, "jaxrace raceline optimiser", fontsize=11, weight="bold",
-                 color="0.25", va="center")
-        fig.text(0.575, 0.965, "left click: add a control point    right click: remove the "
-                 "nearest one", fontsize=8.5, color="0.4", va="center", ha="right")
-        self._buttons, self._timer = {}, None
-        if widgets:
-            from matplotlib.widgets import Button
-
-            actions = (("Optimize", lambda: self.optimize()), ("Stop", self.stop),
-                       ("Polish", lambda: self.polish()), ("Save", lambda: self.save()),
-                       ("Reset", self.reset))
-            colours = {"Optimize": "#cfe8cf", "Stop": "#f4cccc"}
-            for k, (label, action) in enumerate(actions):
-                bax = fig.add_axes((0.045 + k * 0.1, 0.02, 0.09, 0.05))
-                b = Button(bax, label, color=colours.get(label, "0.9"), hovercolor="0.97")
-                b.on_clicked(lambda _event, a=action: self._safely(a))
-                self._buttons[label] = b
-            fig.canvas.mpl_connect("button_press_event", self._on_click)
-            self._timer = fig.canvas.new_timer(interval=150)
-            self._timer.add_callback(self.drain)
-            self._timer.start()
-
-    def _safely(self, action) -> None:
-        """Run a button/mouse action; errors go to the status line (never kill the event loop)."""
-        try:
-            action()
-        except Exception as err:
-            self.status = f"{type(err).__name__}: {err}"
-            self.redraw()
-
-    def _on_click(self, event) -> None:
-        if event.inaxes is not self.ax or event.xdata is None or event.dblclick:
-            return
-        toolbar = getattr(self.fig.canvas, "toolbar", None)
-        if toolbar is not None and str(getattr(toolbar, "mode", "")):
-            return  # zoom/pan clicks are not edits
-        if event.button == 1:
-            self._safely(lambda: self.add_point(event.xdata, event.ydata))
-        elif event.button == 3:
-            self._safely(lambda: self.remove_point(event.xdata, event.ydata))
-
-    def view(self) -> dict:
-        """Numbers drawn by ``redraw`` (numpy): xy (S, 2), v (S,), s (S,) [m], P (n, 2)."""
-        dt = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
-        c, v, speed, P = (np.asarray(a, np.float64) for a in _view(
-            jnp.asarray(self.theta, dt), self.spec, VIEW_SAMPLES, self.cmap,
-            jnp.asarray(self.config.vehicle.v_max, dt), jnp.asarray(self.lap_time, dt)))
-        ds = 0.5 * (speed + np.roll(speed, -1)) / VIEW_SAMPLES
-        s = np.concatenate([[0.0], np.cumsum(ds[:-1])])
-        return dict(xy=c, v=v, s=s, P=P)
-
-    def title(self) -> str:
-        """Title line: track, lap time at the optimiser's samples, its gain, generation, n."""
-        gain = 100.0 * (1.0 - self.lap_time / self.initial_lap_time)
-        penalty = self.cost - self.lap_time
-        walls = "" if penalty <= 0 else f"   penalty {penalty:.2g} s"
-        return (f"{self.track.name}: lap {self.lap_time:.3f} s  (initial "
-                f"{self.initial_lap_time:.3f} s, {gain:+.1f} %)   generation {self.generation}   "
-                f"{self.n_control} control points{walls}")
-
-    def redraw(self) -> None:
-        """Update every artist from the current state and request a draw."""
-        d = self.view()
-        xy = np.vstack([d["xy"], d["xy"][:1]])
-        v = d["v"]
-        self._lc.set_segments(np.stack([xy[:-1], xy[1:]], axis=1))
-        self._lc.set_array(0.5 * (v + np.roll(v, -1)))
-        lo, hi = float(v.min()), float(v.max())
-        self._lc.set_clim(lo, max(hi, lo + 1e-6))
-        P = np.vstack([d["P"], d["P"][:1]])
-        self._poly.set_data(P[:, 0], P[:, 1])
-        self._pts.set_data(d["P"][:, 0], d["P"][:, 1])
-        self.ax.set_title(self.title(), fontsize=12, loc="left")
-        cma = [(g, T) for g, T, src, _ in self.history if src in ("initial", "cma")]
-        pol = [(g, T) for g, T, src, _ in self.history if src == "polish"]
-        self._h_cma.set_data(*np.asarray(cma, dtype=float).reshape(-1, 2).T)
-        self._h_pol.set_data(*np.asarray(pol, dtype=float).reshape(-1, 2).T)
-        self.ax_hist.relim()
-        self.ax_hist.autoscale_view()
-        self._v_line.set_data(d["s"], v)
-        self.ax_v.set_xlim(0.0, max(float(d["s"][-1]), 1e-6))
-        self.ax_v.set_ylim(0.0, 1.08 * max(self.config.vehicle.v_max, hi))
-        self._status_text.set_text(self.status)
-        self.fig.canvas.draw_idle()
-
-    def _flush(self) -> None:
-        """Let an interactive backend paint now (blocking runs inside a button callback)."""
-        try:
-            self.fig.canvas.flush_events()
-        except NotImplementedError:  # non-interactive canvases have no event loop
-            pass
 
 
 def launch(track, config: Config | None = None, *, out_dir="out/gui", screenshot=None,

@@ -14,6 +14,10 @@ callback), ``job`` when a job changes state, and a heartbeat ``job`` event twice
 while a job is busy without a block ending (compiling, polishing, the dense check, a lap).
 The app picks ``optimizer.block`` (unless the page sets it) so that a block takes about a
 quarter of a second: updates arrive at least twice a second.
+
+The runners themselves are ``jaxrace.app.runners`` and their events
+``jaxrace.app.publishers``; this module holds the bus, the jobs and the manager, and
+re-exports the names of both.
 """
 from __future__ import annotations
 
@@ -25,15 +29,18 @@ import time
 import traceback
 from pathlib import Path
 
-import numpy as np
+import numpy as np  # noqa: F401  (importable from here, as before the split)
 
-from jaxrace.app.studio import (AppError, Curve, curve_view, finite, limits_json, rounded, thin)
+from jaxrace.app.studio import (AppError, Curve, curve_view, finite, limits_json,  # noqa: F401
+                                rounded, thin)
+
+# re-exported: the runners and their helpers live in ``runners`` and ``publishers``
+from jaxrace.app.publishers import CURVE_PERIOD_S, CmaPublisher, lap_json, map_grid_json  # noqa: F401
+from jaxrace.app.runners import (_FIGURES, _adopt_curve, _fmt, open_run, result_json,  # noqa: F401
+                                 run_adapt, run_optimize, save_figures)
 
 #: Seconds without an event after which a busy job gets a heartbeat event.
 HEARTBEAT_S = 0.5
-#: A new raceline drawing goes with a progress event at most this often [s] (and always
-#: with the last one of a phase).
-CURVE_PERIOD_S = 0.2
 #: Objective sample evaluations per second the automatic block size assumes: a busy 2-core
 #: machine does 1e6-6e6 (24 control points, 1000 samples, population 17: 60-350 gen/s).
 SAMPLE_RATE = 1.0e6
@@ -235,7 +242,7 @@ class JobManager:
         return job
 
     def _guarded(self, job: Job, runner) -> None:
-        from jaxrace.cli import USER_ERRORS
+        from jaxrace.user_errors import USER_ERRORS
 
         try:
             runner(job, self)
@@ -291,260 +298,3 @@ class JobManager:
             for job in list(self.jobs.values()):
                 if job.busy and now - job.last_event >= HEARTBEAT_S:
                     self.publish_job(job)
-
-
-# ----------------------------------------------------------------------------- run folders
-
-def open_run(folder: Path, kind: str, ident: dict, resume: bool):
-    """The job's output folder, checked and locked (``outputs.prepare_out_dir``), with its
-    ``identity.json``; on resume the folder's run must be the same problem (as the CLI)."""
-    from jaxrace import checkpoint
-    from jaxrace.checkpoint import CheckpointError
-    from jaxrace.outputs import prepare_out_dir
-
-    run = prepare_out_dir(folder, resume=resume, overwrite=False, kind=kind)
-    try:
-        if run.resumed and run.file("identity.json").is_file():
-            have = json.loads(run.file("identity.json").read_text())
-            diff = checkpoint.identity_differences(have, ident)
-            if diff:
-                raise CheckpointError(f"{run.path}: resume: the run there is another problem: "
-                                      + "; ".join(diff))
-        run.write_json("identity.json", ident)
-    except BaseException:
-        run.close("failed")
-        raise
-    return run
-
-
-_FIGURES = threading.Lock()
-
-
-def save_figures(draw) -> list:
-    """Call ``draw()`` (matplotlib on Agg) with the figure lock held: pyplot is not thread-safe."""
-    import matplotlib
-    with _FIGURES:
-        if matplotlib.get_backend().lower() != "agg":
-            matplotlib.use("Agg")
-        return draw()
-
-
-def result_json(info: dict) -> dict:
-    keep = ("lap_time_s", "lap_time_optimizer_samples_s", "initial_lap_time_s", "cma_lap_time_s",
-            "max_limit_ratio_at_optimizer_time", "min_clearance_m", "margin_m",
-            "max_curvature_1pm", "kappa_max_1pm", "feasible", "violations", "generations",
-            "evaluations", "stop_reason", "wall_time_s", "best_executed_lap_time_s",
-            "first_lap_executed_s", "last_lap_executed_s", "crashes", "static_planned_lap_time_s")
-    return {k: info[k] for k in keep if k in info}
-
-
-# ----------------------------------------------------------------------------- publishers
-
-class CmaPublisher:
-    """CMA-ES callback: publishes a ``progress`` event after every block (with the current
-    best raceline at most every ``CURVE_PERIOD_S``); returns the job's stop flag."""
-
-    def __init__(self, manager: JobManager, job: Job, problem, total: int, phase: str,
-                 history: list):
-        self.manager, self.job, self.problem, self.total = manager, job, problem, int(total)
-        self.phase, self.history = phase, history
-        self.t0 = time.perf_counter()
-        self.g0: int | None = None
-        self.last_curve = -math.inf
-        self.best_x = None
-
-    def __call__(self, progress) -> bool:
-        from jaxrace.problem import terms
-
-        job = self.job
-        g = int(np.asarray(progress.state.generation))
-        if self.g0 is None:  # the first block includes compiling it: rates count from here
-            self.g0, self.t0 = g, time.perf_counter()
-        hist = np.asarray(progress.history, dtype=np.float64).reshape(-1)
-        start = len(self.history)
-        tail = hist[start:].tolist()
-        self.history.extend(tail)
-        self.best_x = np.asarray(progress.best_x, dtype=np.float64)
-        t = terms(self.problem, self.best_x)
-        now = time.perf_counter()
-        rate = (g - self.g0) / (now - self.t0) if now - self.t0 > 1e-3 else 0.0
-        job.progress = {"phase": self.phase, "generation": g, "total": self.total,
-                        "lap_time": finite(t["T"]), "cost": finite(t["cost"]),
-                        "penalty": finite(t["cost"] - t["T"]), "rate": round(rate, 1),
-                        "evaluations": int(np.asarray(progress.evaluations))}
-        data = {"progress": job.progress, "history_start": start, "history": tail,
-                "phase": self.phase}
-        last = g >= self.total or job.stop_event.is_set()
-        if last or now - self.last_curve >= CURVE_PERIOD_S:
-            job.curve = curve_view(self.problem, self.best_x)
-            data["curve"] = job.curve
-            self.last_curve = now
-        job.updates += 1
-        data["updates"] = job.updates
-        job.phase = self.phase
-        job.message = (f"{'static phase: ' if self.phase == 'static' else ''}CMA-ES generation "
-                       f"{g}/{self.total}, lap {t['T']:.3f} s")
-        if last:
-            job.message += "; then the polish and the dense check (no intermediate results)"
-        self.manager.publish(job, "progress", data)
-        return job.stop_event.is_set()
-
-
-def lap_json(lap, state, problem) -> dict:
-    """One closed-loop lap for the page: the table row, the executed path and the reference,
-    the crash point, and the learnt map M after the lap (its values at the corridor's nodes,
-    ``map_grid_json``'s mask, in row-major order)."""
-    crash = None
-    if lap.crashed and len(lap.path):
-        crash = rounded(lap.path[-1])
-    return {"lap": int(lap.lap), "planned_lap_time": finite(lap.planned_lap_time),
-            "executed_lap_time": finite(lap.executed_lap_time), "max_e_hat": finite(lap.max_e_hat),
-            "mean_e_hat": finite(lap.mean_e_hat), "crashed": bool(lap.crashed),
-            "failed": bool(lap.failed), "map_min": finite(lap.map_min), "map_max": finite(lap.map_max),
-            "cells_updated": int(lap.cells_updated), "generations": int(lap.generations),
-            "path": rounded(thin(lap.path), 3), "reference": rounded(thin(lap.reference), 3),
-            "crash": crash,
-            "M": rounded(np.asarray(state.M)[np.asarray(problem.geometry.node_in_corridor)], 3),
-            "history": [finite(h) for h in np.asarray(lap.history).tolist()]}
-
-
-def map_grid_json(problem) -> dict:
-    """The constraint map's grid (origin, resolution, shape) and which nodes the corridor uses."""
-    cmap = problem.cmap
-    return {"origin": rounded(np.asarray(cmap.origin)), "resolution": float(cmap.resolution),
-            "shape": list(np.shape(cmap.M)),
-            "mask": np.asarray(problem.geometry.node_in_corridor).astype(int).tolist()}
-
-
-# ----------------------------------------------------------------------------- the runners
-
-def _adopt_curve(job: Job, theta, spec) -> None:
-    """The job's final raceline becomes the editor's curve of its track (same track only)."""
-    slot = job.slot
-    with slot.lock:
-        if slot.track is job.track:
-            slot.curve = Curve(np.asarray(theta, dtype=np.float64), spec, job.id, job.config)
-
-
-def run_optimize(job: Job, manager: JobManager) -> None:
-    """``jaxrace optimize`` in a thread: the same checks, calls and files, progress as events."""
-    from jaxrace import checkpoint, export, optimize, plots
-
-    config, track, out = job.config, job.track, job.folder
-    ident = checkpoint.identity("optimize", track=track, config=config)
-    with open_run(out, "optimize", ident, job.resume) as run:
-        manager.set_phase(job, "compiling", "building the problem and compiling the CMA-ES block "
-                          "(the first run of a layout takes a while)")
-        problem = job.slot.problem(config)
-        o = config.optimizer
-        publisher = CmaPublisher(manager, job, problem, o.generations, "cma", job.history)
-        job.history.clear()
-        result = optimize.optimize(problem, theta0=job.theta0, callback=publisher,
-                                   checkpoint=out / "checkpoint.npz", resume=run.resumed)
-        run.record("checkpoint.npz")
-        job.curve = curve_view(problem, result.theta)
-        _adopt_curve(job, result.theta, result.spec)
-        if job.stop_event.is_set():
-            job.status = "stopped"
-            job.message = (f"stopped after generation {result.generations}: best lap "
-                           f"{result.lap_time:.3f} s (dense check); Resume continues from the "
-                           f"checkpoint")
-            job.result = {"lap_time_s": finite(result.lap_time), "feasible": bool(result.check.feasible),
-                          "violations": list(result.check.violations),
-                          "generations": result.generations, "stopped": True}
-            return
-        manager.set_phase(job, "writing", "writing the output folder")
-        info = export.raceline_summary(result, track)
-        info["wall_time_s"] = run.wall_time_s
-        paths = export.write_raceline(result, track, out, summary=info)
-        paths += save_figures(lambda: plots.save_raceline_figures(result, track, out))
-        for path in paths:
-            run.record(path.name)
-        run.finish({k: info[k] for k in ("lap_time_s", "feasible")})
-        job.result = result_json(info)
-        job.files = list(run.files) + ["manifest.json"]
-        status = "feasible" if info["feasible"] else "INFEASIBLE: " + "; ".join(info["violations"])
-        job.message = (f"done: lap time {info['lap_time_s']:.3f} s (dense check), {status}; "
-                       f"{info['generations']} generations, {info['wall_time_s']:.1f} s")
-
-
-def run_adapt(job: Job, manager: JobManager) -> None:
-    """``jaxrace adapt`` in a thread: static phase, then ``loop.adapt`` lap by lap."""
-    from jaxrace import checkpoint, export, loop, optimize, plots
-    from jaxrace.cli import LoopCheckpoint
-    from jaxrace.app.studio import scenario_toml
-    from jaxrace.scenarios import parse_scenario
-
-    config, track, out, friction = job.config, job.track, job.folder, job.friction
-    ident = checkpoint.identity("adapt", track=track, config=config,
-                                friction_fingerprint=checkpoint.grid_fingerprint(friction))
-    laps = config.adapt.laps
-    with open_run(out, "adapt", ident, False) as run:
-        run.write_text("scenario.toml", scenario_toml(parse_scenario(job.scenario, "scenario")))
-        manager.set_phase(job, "compiling", "static phase: building the problem and compiling "
-                          "the CMA-ES block")
-        problem = job.slot.problem(config)
-        publisher = CmaPublisher(manager, job, problem, config.optimizer.generations, "static",
-                                 job.static_history)
-        static = optimize.optimize(problem, theta0=job.theta0, callback=publisher,
-                                   checkpoint=out / "checkpoint.npz")
-        run.record("checkpoint.npz")
-        job.curve = curve_view(problem, static.theta)
-        if job.stop_event.is_set():
-            job.status = "stopped"
-            job.message = "stopped in the static phase (no lap driven)"
-            return
-        job.map_grid = map_grid_json(problem)
-        job.progress = {"phase": "laps", "static_lap_time": finite(static.lap_time), "lap": 0,
-                        "laps": laps}
-        manager.set_phase(job, "laps", f"static raceline {static.lap_time:.3f} s; driving lap 1 of "
-                          f"{laps} (the first lap compiles the simulator, the MPC and the map "
-                          f"update: ~30 s)")
-        lap_times: list = []
-
-        def on_lap(state, lap) -> bool:
-            entry = lap_json(lap, state, problem)
-            job.laps.append(entry)
-            lap_times.append(lap.executed_lap_time)
-            job.history.extend(entry["history"])
-            job.progress = {**job.progress, "lap": int(lap.lap)}
-            more = int(lap.lap) < laps and not job.stop_event.is_set()
-            job.message = (f"lap {lap.lap}/{laps}: executed {lap.executed_lap_time:.3f} s"
-                           f"{', CRASH' if lap.crashed else ''}"
-                           + (f"; driving lap {lap.lap + 1}" if more else ""))
-            extra = {"map_grid": job.map_grid} if len(job.laps) == 1 else {}
-            manager.publish(job, "lap", {"lap": entry, "state": job.brief(), **extra})
-            return job.stop_event.is_set()
-
-        saver = LoopCheckpoint(out / "adapt_checkpoint.npz", ident, static.lap_time,
-                               static.history, [])
-        result = loop.adapt(problem, friction, laps=laps, static=static,
-                            callbacks=[on_lap, saver])
-        if not result.laps:
-            return
-        manager.set_phase(job, "writing", "writing the output folder")
-        final = loop.final_raceline(result)
-        _adopt_curve(job, final.theta, final.spec)
-        info = export.raceline_summary(final, track)
-        info.update(loop.summary(result.laps, result.static_lap_time, result.feedback_start))
-        info["wall_time_s"] = run.wall_time_s
-        info["evaluations"] = int(final.evaluations)
-        info["laps_requested"] = laps
-        paths = export.write_raceline(final, track, out, summary=info)
-        paths += [export.write_laps_csv(result.laps, out / "laps.csv"),
-                  export.write_constraint_map(result.constraint_map, out)]
-        paths += save_figures(lambda: plots.save_raceline_figures(final, track, out)
-                              + plots.save_adapt_figures(result, track, out, friction=friction))
-        for path in paths + [out / "adapt_checkpoint.npz"]:
-            run.record(path.name)
-        run.finish({"last_lap_executed_s": info["last_lap_executed_s"], "crashes": info["crashes"]})
-        job.result = result_json(info)
-        job.files = list(run.files) + ["manifest.json"]
-        stopped = " (stopped early)" if len(result.laps) < laps else ""
-        job.message = (f"done{stopped}: {len(result.laps)} laps, last executed "
-                       f"{_fmt(info['last_lap_executed_s'])} s, best {_fmt(info['best_executed_lap_time_s'])} s, "
-                       f"{info['crashes']} crash(es)")
-
-
-def _fmt(x) -> str:
-    return "-" if x is None or not math.isfinite(float(x)) else f"{float(x):.3f}"
