@@ -29,8 +29,10 @@ import optax
 from jaxrace import cmaes, nurbs, timing
 from jaxrace.constraint_map import ConstraintMap, scale_at
 from jaxrace.grid import bilinear
+from jaxrace.min_curvature import mincurv
 from jaxrace.objective import ObjectiveParams, objective_terms, penalties
-from jaxrace.problem import RacelineProblem, first_curve, map_limits, terms, wide_dtype
+from jaxrace.problem import (RacelineProblem, first_curve, map_limits, speed_limits, terms,
+                             wide_dtype)
 
 #: Tolerances of the dense re-check: clearance below ``margin - CLEARANCE_TOL`` [m] or a
 #: curvature above ``kappa_max * (1 + CURVATURE_TOL)`` is reported as a violation.
@@ -127,8 +129,6 @@ def initial_path(problem: RacelineProblem) -> np.ndarray:
     track, config = problem.track, problem.config
     if config.optimizer.init == "mincurv":
         try:
-            from jaxrace.baselines.mincurv import mincurv
-            from jaxrace.problem import speed_limits
             return np.asarray(mincurv(track, speed_limits(config), margin=config.vehicle.margin).xy)
         except Exception as err:  # a failure of the first path must not stop the optimiser
             warnings.warn(f"minimum-curvature initial path failed ({err}); using the centerline")

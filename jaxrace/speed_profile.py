@@ -20,18 +20,20 @@ Closed-path geometry (a chord-length periodic cubic spline, and the uniform peri
 operators that minimum curvature and the homeomorphism raceline are built on) comes from
 ``jaxrace.path``; ``ClosedPath`` / ``closed_path`` / ``resample_closed`` package it for the
 baselines, which need a path's ``ds`` and curvature before they can ask for a speed.
+
+``speed_profile_jax`` (jittable, vmappable over candidate paths) lives in
+``jaxrace.speed_profile_jax`` and is re-exported here.
 """
 from __future__ import annotations
 
 from typing import Any, NamedTuple
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 from scipy.interpolate import CubicSpline
 
 from jaxrace import path as _path
 from jaxrace.path import periodic_spline_operators, periodic_spline_sampler  # noqa: F401  (re-exported)
+from jaxrace.speed_profile_jax import speed_profile_jax  # noqa: F401  (re-exported)
 
 FRICTION_MODELS = ("box", "ellipse")
 
@@ -229,6 +231,45 @@ def _check_friction(friction: str) -> None:
         raise ValueError(f"friction: expected one of {FRICTION_MODELS}, got {friction!r}")
 
 
+def _check_profile_inputs(ds, kappa, limits: Limits, scale):
+    """Validated (ds, kappa, a_par, a_perp) of ``speed_profile``, the limits scaled per point."""
+    ds = np.asarray(ds, dtype=float)
+    kappa = np.asarray(kappa, dtype=float)
+    n = ds.shape[0]
+    if ds.ndim != 1 or kappa.shape != (n,) or n < 2:
+        raise ValueError(f"speed_profile: ds and kappa must be (N,) with N >= 2, got {ds.shape} and {kappa.shape}")
+    if not np.all(np.isfinite(kappa)):
+        raise ValueError("kappa: contains non-finite values")
+    _per_point(ds, n, "ds")
+    _check_friction(limits.friction)
+    if not limits.v_max > 0:
+        raise ValueError(f"limits.v_max: must be > 0, got {limits.v_max}")
+    sc = _per_point(scale, n, "scale")
+    a_par = _per_point(limits.a_par_max, n, "limits.a_par_max") * sc
+    a_perp = _per_point(limits.a_perp_max, n, "limits.a_perp_max") * sc
+    return ds, kappa, a_par, a_perp
+
+
+def _forward_backward(v, ds, a_avail, tol: float, max_wraps: int):
+    """Backward (braking) and forward (accelerating) passes around the lap, in place on the
+    speed limit v, until no speed changes by more than tol: (v, wraps)."""
+    n = ds.shape[0]
+    wraps = 0
+    for wraps in range(1, max_wraps + 1):
+        v_old = v.copy()
+        for i in range(n - 1, -1, -1):        # backward: braking into the next point
+            j = (i + 1) % n
+            v[i] = min(v[i], np.sqrt(v[j] ** 2 + 2.0 * a_avail(j, v[j]) * ds[i]))
+        for i in range(n):                    # forward: accelerating out of point i
+            j = (i + 1) % n
+            v[j] = min(v[j], np.sqrt(v[i] ** 2 + 2.0 * a_avail(i, v[i]) * ds[i]))
+        if np.max(np.abs(v - v_old)) <= tol:
+            break
+    else:
+        raise RuntimeError(f"speed_profile: not converged after {max_wraps} wraps")
+    return v, wraps
+
+
 def speed_profile(ds, kappa, limits: Limits = Limits(), scale=1.0, *,
                   tol: float = 1e-10, max_wraps: int = 50) -> SpeedProfile:
     """Time-optimal speed on a fixed closed path by forward-backward passes (NumPy).
@@ -248,20 +289,7 @@ def speed_profile(ds, kappa, limits: Limits = Limits(), scale=1.0, *,
     Returns:
       SpeedProfile with v, ax, ay, t (N,) and the lap time [s].
     """
-    ds = np.asarray(ds, dtype=float)
-    kappa = np.asarray(kappa, dtype=float)
-    n = ds.shape[0]
-    if ds.ndim != 1 or kappa.shape != (n,) or n < 2:
-        raise ValueError(f"speed_profile: ds and kappa must be (N,) with N >= 2, got {ds.shape} and {kappa.shape}")
-    if not np.all(np.isfinite(kappa)):
-        raise ValueError("kappa: contains non-finite values")
-    _per_point(ds, n, "ds")
-    _check_friction(limits.friction)
-    if not limits.v_max > 0:
-        raise ValueError(f"limits.v_max: must be > 0, got {limits.v_max}")
-    sc = _per_point(scale, n, "scale")
-    a_par = _per_point(limits.a_par_max, n, "limits.a_par_max") * sc
-    a_perp = _per_point(limits.a_perp_max, n, "limits.a_perp_max") * sc
+    ds, kappa, a_par, a_perp = _check_profile_inputs(ds, kappa, limits, scale)
     absk = np.abs(kappa)
     with np.errstate(divide="ignore"):
         v_lim = np.minimum(limits.v_max, np.sqrt(a_perp / absk))
@@ -274,20 +302,7 @@ def speed_profile(ds, kappa, limits: Limits = Limits(), scale=1.0, *,
         r = vi * vi * absk[i] / a_perp[i]
         return a_par[i] * np.sqrt(max(0.0, 1.0 - r * r))
 
-    v = v_lim.copy()
-    wraps = 0
-    for wraps in range(1, max_wraps + 1):
-        v_old = v.copy()
-        for i in range(n - 1, -1, -1):        # backward: braking into the next point
-            j = (i + 1) % n
-            v[i] = min(v[i], np.sqrt(v[j] ** 2 + 2.0 * a_avail(j, v[j]) * ds[i]))
-        for i in range(n):                    # forward: accelerating out of point i
-            j = (i + 1) % n
-            v[j] = min(v[j], np.sqrt(v[i] ** 2 + 2.0 * a_avail(i, v[i]) * ds[i]))
-        if np.max(np.abs(v - v_old)) <= tol:
-            break
-    else:
-        raise RuntimeError(f"speed_profile: not converged after {max_wraps} wraps")
+    v, wraps = _forward_backward(v_lim.copy(), ds, a_avail, tol, max_wraps)
     v_next = np.roll(v, -1)
     dt = 2.0 * ds / (v + v_next)
     t = np.concatenate([[0.0], np.cumsum(dt[:-1])])
@@ -354,63 +369,3 @@ def centerline_result(track, limits: Limits = Limits(), step: float = 0.1) -> Ba
     """The centerline driven at its best speed (resampled at ``step`` metres)."""
     path, _ = resample_closed(np.asarray(track.xy), step)
     return profile_result("centerline", path.xy, limits)
-
-
-# --------------------------------------------------------------------------------------
-# speed profile (JAX: jittable, vmappable over candidate paths)
-# --------------------------------------------------------------------------------------
-
-def speed_profile_jax(ds, kappa, v_max, a_par_max, a_perp_max, ellipse: bool = False):
-    """Forward-backward speed profile in JAX; jit/vmap friendly, float32 safe.
-
-    The closed lap is handled exactly in one backward and one forward pass by starting
-    both at the point with the lowest cornering speed limit: no profile can be faster
-    than its own limit there, and no pass can push a speed below the global minimum of
-    the limit, so the speed at that point is known before the passes.
-
-    Args:
-      ds: (N,) segment lengths [m]; kappa: (N,) curvature [1/m].
-      v_max: scalar [m/s]; a_par_max, a_perp_max: scalar or (N,) limits [m/s^2] (a
-        constraint-map factor already multiplied in).
-      ellipse: static; friction ellipse instead of the box model.
-
-    Returns:
-      (v (N,), lap_time ()) in the dtype of ``ds``.
-    """
-    ds = jnp.asarray(ds)
-    kappa = jnp.asarray(kappa, ds.dtype)
-    n = ds.shape[0]
-    a_par = jnp.broadcast_to(jnp.asarray(a_par_max, ds.dtype), (n,))
-    a_perp = jnp.broadcast_to(jnp.asarray(a_perp_max, ds.dtype), (n,))
-    absk = jnp.abs(kappa)
-    safe_k = jnp.where(absk > 0, absk, 1.0)
-    v_lim = jnp.where(absk > 0, jnp.minimum(v_max, jnp.sqrt(a_perp / safe_k)), v_max)
-    k0 = jnp.argmin(v_lim)
-    idx = (jnp.arange(n) + k0) % n
-    ds_r, k_r, ap_r, aq_r, vl_r = ds[idx], absk[idx], a_par[idx], a_perp[idx], v_lim[idx]
-
-    def a_avail(a_p, a_q, k, v):
-        if not ellipse:
-            return a_p
-        r = v * v * k / a_q
-        return a_p * jnp.sqrt(jnp.maximum(0.0, 1.0 - r * r))
-
-    # backward over i = N-1 .. 0 with v[N] = v[0] = v_lim[0] (the wrap point)
-    def bwd(v_next, xs):
-        d, vl, ap_n, aq_n, k_n = xs
-        v = jnp.minimum(vl, jnp.sqrt(v_next * v_next + 2.0 * a_avail(ap_n, aq_n, k_n, v_next) * d))
-        return v, v
-
-    nxt = jnp.roll(jnp.arange(n), -1)
-    _, v_b = jax.lax.scan(bwd, vl_r[0], (ds_r, vl_r, ap_r[nxt], aq_r[nxt], k_r[nxt]), reverse=True)
-
-    def fwd(v_prev, xs):
-        d, vb_next, ap, aq, k = xs
-        v = jnp.minimum(vb_next, jnp.sqrt(v_prev * v_prev + 2.0 * a_avail(ap, aq, k, v_prev) * d))
-        return v, v
-
-    _, v_f = jax.lax.scan(fwd, v_b[0], (ds_r[:-1], v_b[1:], ap_r[:-1], aq_r[:-1], k_r[:-1]))
-    v_r = jnp.concatenate([v_b[:1], v_f])
-    lap = jnp.sum(2.0 * ds_r / (v_r + jnp.roll(v_r, -1)))
-    v = jnp.zeros_like(v_r).at[idx].set(v_r)
-    return v, lap
