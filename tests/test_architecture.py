@@ -21,15 +21,11 @@ PACKAGE = Path(__file__).resolve().parents[1] / "jaxrace"
 ROOT = PACKAGE.parent
 
 MAX_MODULE_LINES = 450
-MAX_FUNCTION_LINES = 80
+MAX_FUNCTION_LINES = 75
 
 #: Modules exempt from the size limits for now: {path relative to the repository: reason}.
 #: Every entry is a module being split by its owner; delete the entry once it is split.
-KNOWN_LONG: dict[str, str] = {
-    "jaxrace/config.py": "503 lines (module limit 450); being split by its owner",
-    "jaxrace/mpc.py": "520 lines (module limit 450); being split by its owner",
-    "jaxrace/sweep/runner.py": "475 lines (module limit 450); being split by its owner",
-}
+KNOWN_LONG: dict[str, str] = {}
 
 #: Packages and modules the core must not import (a prefix matches the module and, for
 #: ``cli`` and ``gui``, the modules split from it: ``jaxrace.cli_export``, ``jaxrace.gui_worker``).
@@ -186,3 +182,46 @@ def test_import_scanner_sees_every_form():
             "jaxrace.gui"} <= names
     assert _resolve("strategy", 1, "jaxrace.cmaes", True) == "jaxrace.cmaes.strategy"
     assert _resolve(None, 2, "jaxrace.cmaes.runner", False) == "jaxrace"
+
+
+# ----------------------------------------------------------------------------- data flow
+
+#: The compute modules in the order data flows through them (README: track -> raceline ->
+#: lap time -> lap -> errors -> map -> raceline; ``problem`` gathers every parameter set, the
+#: loop closes the circle). A module ``x_y`` split from ``x`` has ``x``'s place. The I/O edge
+#: (formats, outputs, checkpoint, export) and the drivers (cli, app, gui, sweep) are outside.
+DATA_FLOW = ("config", "grid", "path", "occupancy", "track", "nurbs", "constraint_map", "timing",
+             "objective", "reference", "speed_profile", "qp_solvers", "min_curvature", "vehicle",
+             "plant", "mpc", "sim", "feedback", "scenarios", "problem", "optimize", "loop")
+
+
+def _flow_rank(module: str):
+    """Place of ``jaxrace.<name>...`` in DATA_FLOW (the longest matching stem), else None."""
+    parts = module.split(".")
+    if len(parts) < 2 or parts[0] != "jaxrace":
+        return None
+    hits = [i for i, m in enumerate(DATA_FLOW) if parts[1] == m or parts[1].startswith(m + "_")]
+    return max(hits, key=lambda i: len(DATA_FLOW[i])) if hits else None
+
+
+def test_no_module_imports_one_later_in_the_data_flow():
+    offences = []
+    for path in _modules():
+        name = _module_name(path)
+        mine = _flow_rank(name)
+        if mine is None:
+            continue
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        for line, imported in _imported_names(tree, name, path.name == "__init__.py"):
+            theirs = _flow_rank(imported)
+            if theirs is not None and theirs > mine:
+                offences.append(f"{_rel(path)}:{line} ({DATA_FLOW[mine]}) imports {imported} "
+                                f"({DATA_FLOW[theirs]}, later in the flow)")
+    assert not offences, "\n".join(offences)
+
+
+def test_flow_rank_matches_split_modules_by_their_longest_stem():
+    assert DATA_FLOW[_flow_rank("jaxrace.speed_profile_jax")] == "speed_profile"
+    assert DATA_FLOW[_flow_rank("jaxrace.loop.host")] == "loop"
+    assert DATA_FLOW[_flow_rank("jaxrace.mpc_riccati")] == "mpc"
+    assert _flow_rank("jaxrace.formats") is None and _flow_rank("numpy") is None

@@ -8,13 +8,16 @@ server-sent events, edits the raceline's control points, draws friction patches 
 every file a run writes for download.
 
 Modules:
-  ``studio``: the workspace (uploads, job folders), loaded tracks, the editor's curve,
-    friction scenarios from the page; plain data in, JSON-ready dicts out.
-  ``jobs``: the event bus, the job manager (a thread per job, one job per track) and the two
-    runners, ``run_optimize`` (``optimize.optimize`` with a publishing callback) and
-    ``run_adapt`` (``loop.adapt`` with a lap publisher); both write the same output folder
-    as ``jaxrace optimize`` / ``jaxrace adapt``.
-  ``server``: the HTTP routes (``create_app``) and ``serve`` (``jaxrace app``).
+  ``studio``: the workspace (uploads, job folders), loaded tracks, the editor's curve;
+    ``scenario_io``: friction scenarios from the page; plain data in, JSON-ready dicts out.
+  ``jobs``: the event bus and the job manager (a thread per job, one job per track);
+    ``runners``: ``run_optimize`` (``optimize.optimize`` with a publishing callback) and
+    ``run_adapt`` (``loop.adapt`` with a lap publisher), writing the same output folder as
+    ``jaxrace optimize`` / ``jaxrace adapt``; ``publishers``: what they send to the page.
+  ``server``: the route table (``create_app``) and ``serve`` (``jaxrace app``); the handlers
+    are ``routes_page``, ``routes_tracks``, ``routes_scenarios``, ``routes_jobs`` (one class
+    each, bound to the ``state.Studio``); ``payloads`` reads requests, ``guard`` is the
+    middleware that refuses state changes without the page's header and sets the CSP.
 
 Nothing from a request is executed or evaluated: numbers and names are validated, files
 are parsed by the same readers as the CLI (``Track.from_csv`` / ``Track.from_map``,

@@ -1,0 +1,25 @@
+"""The closed loop of the paper as data: ``LoopState`` and one pure lap ``step``.
+
+``step(problem, state, friction) -> (state, LapRecord)`` is one lap:
+
+1. **drive**: the best raceline becomes a ``Reference`` (uniform in u = t/T) on the
+   planning map, and the simulator drives it with the MPC on the friction field the
+   planner never sees (``jaxrace.sim.simulate``);
+2. **learn**: ``feedback.blame`` + ``feedback.map_update`` turn the tracking errors into
+   a new constraint map; after a lap that failed anywhere (a conservative error) the
+   progressive gain is multiplied by ``failure_backoff``;
+3. **replan**: CMA-ES continues *warm* on the new map (same mean, covariance and step
+   size), followed by the gradient polish.
+
+It is pure and jittable (the problem's configuration static) and ``jax.vmap``s over a
+batch of states and friction fields: that is how ``jaxrace sweep`` runs many
+scenarios and seeds in one compiled call. ``run`` is the thin host loop around it:
+it calls ``step``, hands each record to callbacks (progress line, checkpoint,
+plots) and stops on request.
+"""
+from jaxrace.loop.host import (AdaptResult, Lap, adapt, final_raceline, lap_line, run,  # noqa: F401
+                               state_arrays, state_from_arrays, summary, to_host, unbatch)
+from jaxrace.loop.lap_step import (LapRecord, Learned, LoopGains, LoopState, _observed_range,  # noqa: F401
+                                   arc_length_of, batch_step, drive, init_state, learn,
+                                   loop_gains, planning_map, reference_of, replan, state_map,
+                                   step, step_jit)

@@ -1,0 +1,281 @@
+"""The closed loop's state and its pure lap ``step`` (drive -> learn -> replan); see ``jaxrace.loop``."""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxrace import cmaes, feedback, nurbs, sim, timing
+from jaxrace.constraint_map import ConstraintMap
+from jaxrace.feedback import FeedbackParams
+from jaxrace.grid import Grid
+from jaxrace.optimize import polish_per_stage, polish_stages
+from jaxrace.problem import (RacelineProblem, feedback_params, map_limits, mpc_weights, plant_params,
+                             sim_settings, vehicle_params, wide_dtype)
+from jaxrace.reference import Reference, reference_from_derivatives
+
+
+class LoopGains(NamedTuple):
+    """The closed loop's numeric settings (arrays: a sweep batches them per cell).
+
+    Attributes:
+      feedback: FeedbackParams of the map update.
+      failure_backoff: () factor of the progressive gain after a failed lap.
+      explore: () the planner optimises on ``M + explore sqrt(V)``.
+    """
+
+    feedback: FeedbackParams
+    failure_backoff: jnp.ndarray
+    explore: jnp.ndarray
+
+
+class LoopState(NamedTuple):
+    """Everything the loop carries from one lap to the next (a pytree; batch it in front).
+
+    Attributes:
+      theta: (4n,) parameters of the current raceline.
+      cma: CMAState of the warm CMA-ES.
+      M, V: (NX, NY) constraint map scale factors and variances.
+      progress_scale: () multiplier of ``w_plus`` (halved after failures).
+      lap: () int32 laps driven so far; generations: () int32 CMA-ES generations so far.
+      seed: () int32, lap l samples CMA-ES with ``PRNGKey(seed + l)``.
+      gains: LoopGains.
+    """
+
+    theta: jnp.ndarray
+    cma: cmaes.CMAState
+    M: jnp.ndarray
+    V: jnp.ndarray
+    progress_scale: jnp.ndarray
+    lap: jnp.ndarray
+    generations: jnp.ndarray
+    seed: jnp.ndarray
+    gains: LoopGains
+
+
+class LapRecord(NamedTuple):
+    """One lap (arrays; a leading batch axis when vmapped).
+
+    Attributes:
+      lap: lap number (1 = first lap driven, on the static raceline).
+      planned_lap_time: lap time of the driven raceline on the map it was planned on [s].
+      executed_lap_time: simulated lap time [s] (inf if the lap was not completed).
+      max_e_hat, mean_e_hat: largest and mean tracking error of the lap [m] (NaN: none).
+      crashed: the car touched a wall; spun: it passed the spin bounds; failed: a
+        conservative error anywhere.
+      map_min, map_max: range of M over the cells updated so far (all cells if none).
+      cells_updated: cells this lap's update touched.
+      generations: total CMA-ES generations when the next raceline was planned.
+      path: (J, 2) executed positions [m]; valid: (J,) bool samples driven.
+      reference: (K, 2) the planned raceline that was driven [m].
+      history: (G,) best cost per warm CMA-ES generation after the lap (NaN once stopped).
+    """
+
+    lap: jnp.ndarray
+    planned_lap_time: jnp.ndarray
+    executed_lap_time: jnp.ndarray
+    max_e_hat: jnp.ndarray
+    mean_e_hat: jnp.ndarray
+    crashed: jnp.ndarray
+    spun: jnp.ndarray
+    failed: jnp.ndarray
+    map_min: jnp.ndarray
+    map_max: jnp.ndarray
+    cells_updated: jnp.ndarray
+    generations: jnp.ndarray
+    path: jnp.ndarray
+    valid: jnp.ndarray
+    reference: jnp.ndarray
+    history: jnp.ndarray
+
+
+# ----------------------------------------------------------------------------- pieces
+
+def loop_gains(config) -> LoopGains:
+    """LoopGains from a Config's [adapt] section (wide dtype)."""
+    wide = wide_dtype()
+    a = config.adapt
+    fb = jax.tree_util.tree_map(lambda v: jnp.asarray(v, wide), feedback_params(config))
+    return LoopGains(fb, jnp.asarray(a.failure_backoff, wide), jnp.asarray(a.explore, wide))
+
+
+def init_state(problem: RacelineProblem, theta, cma_state: cmaes.CMAState,
+               seed: int | None = None, gains: LoopGains | None = None,
+               generations: int = 0) -> LoopState:
+    """The loop's state after the static phase: raceline ``theta`` (4n,) and its CMA-ES state
+    on the nominal map (M = 1, V = V0); ``generations``: those of the static phase."""
+    wide = wide_dtype()
+    cfg = problem.config
+    return LoopState(theta=jnp.asarray(theta, wide),
+                     cma=jax.tree_util.tree_map(jnp.asarray, cma_state),
+                     M=jnp.asarray(problem.cmap.M, wide), V=jnp.asarray(problem.cmap.V, wide),
+                     progress_scale=jnp.asarray(1.0, wide), lap=jnp.asarray(0, jnp.int32),
+                     generations=jnp.asarray(generations, jnp.int32),
+                     seed=jnp.asarray(cfg.optimizer.seed if seed is None else seed, jnp.int32),
+                     gains=loop_gains(cfg) if gains is None else gains)
+
+
+def state_map(problem: RacelineProblem, state: LoopState) -> ConstraintMap:
+    """The state's constraint map (the problem's grid with the state's M and V)."""
+    cmap = jax.tree_util.tree_map(lambda a: jnp.asarray(a, state.M.dtype), problem.cmap)
+    return cmap._replace(M=state.M, V=state.V)
+
+
+def planning_map(cmap: ConstraintMap, explore) -> ConstraintMap:
+    """The map the planner optimises on: ``M + explore * sqrt(V)`` (optimism where unsure)."""
+    return cmap._replace(M=cmap.M + jnp.maximum(explore, 0.0) * jnp.sqrt(cmap.V))
+
+
+def reference_of(problem: RacelineProblem, theta, cmap: ConstraintMap) -> Reference:
+    """The raceline as a ``Reference``: K = n_samples samples c(k/K) with exact derivatives,
+    timed by the time scaling on ``cmap``."""
+    v = problem.config.vehicle
+    cs = nurbs.evaluate(theta, problem.spec, problem.n_samples)
+    a_par, a_perp = map_limits(cmap, cs.c)
+    T = timing.lap_time(cs.d1, cs.d2, a_par, a_perp, v.v_max, v.combined)
+    return reference_from_derivatives(cs.c, cs.d1, cs.d2, T)
+
+
+def drive(problem: RacelineProblem, ref: Reference, friction: Grid, key=None) -> sim.LapResult:
+    """Simulate one lap of ``ref`` with a flying start on the simulated car of ``[sim]``
+    (``key``: PRNG key of the sensor noise, default PRNGKey(0))."""
+    if problem.sim_steps <= 0:
+        raise ValueError("drive: the problem has no lap budget; use problem.with_lap_budget(T)")
+    dt = ref.xy.dtype
+    car = vehicle_params(problem.config)
+    cast = lambda a: jnp.asarray(a, dt)  # noqa: E731
+    return sim.simulate(ref, jax.tree_util.tree_map(cast, friction),
+                        jax.tree_util.tree_map(cast, problem.sdf), sim.start_state(ref, car),
+                        car, mpc_weights(problem.config),
+                        sim_settings(problem.config, problem.sim_steps),
+                        plant_params(problem.config), key)
+
+
+def arc_length_of(problem: RacelineProblem, xy) -> jnp.ndarray:
+    """(K,) arc length [m] of the nearest centerline point of each point (K, 2)."""
+    g = problem.geometry
+    c = jnp.asarray(g.centerline, xy.dtype)
+
+    def nearest(p):
+        return jnp.argmin(jnp.sum((c - p) ** 2, axis=-1))
+
+    idx = jax.lax.map(nearest, xy, batch_size=256)
+    return jnp.asarray(g.centerline_s, xy.dtype)[idx]
+
+
+class Learned(NamedTuple):
+    """Result of ``learn``: the new map, cells touched, whether the lap failed anywhere."""
+
+    cmap: ConstraintMap
+    cells_updated: jnp.ndarray
+    failed: jnp.ndarray
+
+
+def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: sim.LapResult,
+          fb: FeedbackParams) -> Learned:
+    """Blame regions + Kalman map update from one executed lap (paper Sec. III-D).
+
+    ``fb.w_plus`` already includes the progress scale. ``failed`` is True where any
+    executed sample got a conservative (negative) modulated error, i.e. it reached
+    ``e_th`` or ended the lap in a crash.
+    """
+    a = problem.config.adapt
+    dt = ref.xy.dtype
+    k = ref.xy.shape[0]
+    lap_len = jnp.sum(jnp.linalg.norm(jnp.roll(ref.xy, -1, axis=0) - ref.xy, axis=1))
+    max_region = jnp.maximum(jnp.round(a.max_region / lap_len * k).astype(jnp.int32), 1)
+    a_par_max, a_perp_max = map_limits(cmap, ref.xy)
+    util = feedback.limit_utilisation(ref.speed, ref.curvature, ref.a_par, a_par_max, a_perp_max,
+                                      problem.combined)
+    blamed = feedback.blame(ref.a_par, jnp.asarray(lap.e_hat, dt), lap.i_min, lap.valid, fb,
+                            max_region, crashed=lap.crashed, form=a.error_form,
+                            utilisation=util if a.gate_by_utilisation else None)
+    extra = None
+    g = problem.geometry
+    if a.spread == "corridor":
+        extra = feedback.corridor_errors(blamed.error, blamed.measured, arc_length_of(problem, ref.xy),
+                                         jnp.asarray(g.node_s, dt), g.node_in_corridor,
+                                         jnp.asarray(g.length, dt), a.radius)
+    upd = feedback.map_update(cmap.M, cmap.V, cmap.origin, cmap.resolution, ref.xy, blamed.error,
+                              blamed.measured, a.radius, fb,
+                              feedback.window_halfwidth(a.radius, a.map_resolution),
+                              extra_negative=extra)
+    failed = jnp.any(jnp.where(lap.valid, blamed.modulated < 0, False))
+    return Learned(cmap._replace(M=upd.M, V=upd.V), jnp.sum(upd.updated).astype(jnp.int32), failed)
+
+
+def replan(problem: RacelineProblem, theta, cma_state: cmaes.CMAState, plan: ConstraintMap, key):
+    """Warm CMA-ES (``adapt.generations_per_lap`` generations) then the polish on ``plan``.
+
+    Returns:
+      (theta (4n,), CMAState, history (G,) best cost per generation).
+    """
+    cfg = problem.config
+    o, a = cfg.optimizer, cfg.adapt
+    n, lam = problem.spec.size, problem.popsize
+    params = cmaes.default_params(n, lam, elitist_x0=True)
+    options = cmaes.default_stop(n, lam, o.sigma0 * max(o.std_control, o.std_weight, o.std_knot),
+                                 max_generations=a.generations_per_lap, max_evaluations=None)
+    state = cmaes.warm_start(cma_state, theta)
+    state, (history, _) = cmaes.run_generations(
+        problem.cost_fn(), state, params, options, key, problem.objective_args(plan),
+        length=max(a.generations_per_lap, 1), objective_dtype=problem.dtype)
+    best = jnp.where(state.best_f < jnp.inf, state.best_x, theta)
+    if a.polish_steps > 0:
+        best = polish_stages(problem, best, plan, polish_per_stage(a.polish_steps))
+    return best, state, history
+
+
+def _observed_range(cmap: ConstraintMap, V0: float):
+    """(min, max) of M over the cells an update has touched (their V left V0), else of all M."""
+    seen = ~jnp.isclose(cmap.V, V0, rtol=1e-6, atol=0.0)
+    any_seen = jnp.any(seen)
+    lo = jnp.where(any_seen, jnp.min(jnp.where(seen, cmap.M, jnp.inf)), jnp.min(cmap.M))
+    hi = jnp.where(any_seen, jnp.max(jnp.where(seen, cmap.M, -jnp.inf)), jnp.max(cmap.M))
+    return lo, hi
+
+
+# ----------------------------------------------------------------------------- the step
+
+def step(problem: RacelineProblem, state: LoopState, friction: Grid):
+    """One lap of the closed loop: drive -> blame and map update -> warm CMA-ES -> polish.
+
+    Args:
+      problem: the RacelineProblem (with a lap budget, ``with_lap_budget``).
+      state: LoopState; friction: Grid of mu (the truth the planner never sees).
+
+    Returns:
+      (new LoopState, LapRecord). Pure; ``jax.vmap(step, (None, 0, 0))`` runs a batch.
+    """
+    g = state.gains
+    lap_no = state.lap + 1
+    cmap = state_map(problem, state)
+    ref = reference_of(problem, state.theta, planning_map(cmap, g.explore))
+    lap = drive(problem, ref, friction, jax.random.fold_in(jax.random.PRNGKey(state.seed), lap_no))
+    fb = g.feedback._replace(w_plus=g.feedback.w_plus * state.progress_scale)
+    learned = learn(problem, cmap, ref, lap, fb)
+    scale = jnp.where(learned.failed, state.progress_scale * g.failure_backoff, state.progress_scale)
+    key = jax.random.fold_in(jax.random.PRNGKey(state.seed + lap_no), 0)
+    theta, cma, history = replan(problem, state.theta, state.cma,
+                                 planning_map(learned.cmap, g.explore), key)
+    generations = state.generations + cma.generation
+    e = jnp.where(lap.valid, lap.e_hat, jnp.nan)
+    any_valid = jnp.any(lap.valid)
+    lo, hi = _observed_range(learned.cmap, problem.config.adapt.V0)
+    record = LapRecord(
+        lap=lap_no, planned_lap_time=ref.T,
+        executed_lap_time=jnp.where(lap.lap_completed, lap.lap_time, jnp.inf),
+        max_e_hat=jnp.where(any_valid, jnp.nanmax(e), jnp.nan),
+        mean_e_hat=jnp.where(any_valid, jnp.nanmean(e), jnp.nan),
+        crashed=lap.crashed, spun=lap.spun, failed=learned.failed, map_min=lo, map_max=hi,
+        cells_updated=learned.cells_updated, generations=generations,
+        path=lap.states[:, :2], valid=lap.valid, reference=ref.xy, history=history)
+    new = LoopState(theta=theta, cma=cma, M=learned.cmap.M, V=learned.cmap.V, progress_scale=scale,
+                    lap=lap_no, generations=generations, seed=state.seed, gains=g)
+    return new, record
+
+
+step_jit = jax.jit(step)
+batch_step = jax.jit(jax.vmap(step, in_axes=(None, 0, 0)))
+batch_step.__doc__ = "``step`` vmapped over a leading axis of states and friction fields."
