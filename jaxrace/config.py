@@ -18,254 +18,12 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
-
-class ConfigError(ValueError):
-    """A configuration file or value is invalid; the message names the source and the key."""
-
-
-@dataclass(frozen=True)
-class VehicleConfig:
-    """Limits of the car used for planning (F1TENTH defaults, NOTES.md section 3).
-
-    Attributes:
-      v_max: top speed [m/s].
-      a_par: nominal longitudinal acceleration limit [m/s^2] (scaled by the map M).
-      a_perp: nominal lateral acceleration limit [m/s^2] (scaled by the map M).
-      wheelbase: L = lf + lr [m].
-      delta_max: steering limit [rad]; kappa_max = tan(delta_max) / L.
-      margin: required clearance of the car's centre from the walls [m]
-        (half the car width plus a safety distance).
-      limits: "box" (the paper: |a_par| <= a_par and |a_perp| <= a_perp at once) or
-        "ellipse" ((a_par/a_par)^2 + (a_perp/a_perp)^2 <= 1: a tyre's friction circle).
-    """
-
-    v_max: float = 10.0
-    a_par: float = 5.0
-    a_perp: float = 7.0
-    wheelbase: float = 0.3302
-    delta_max: float = 0.4189
-    margin: float = 0.3
-    limits: str = "box"
-
-    @property
-    def kappa_max(self) -> float:
-        """Largest path curvature the steering allows [1/m]."""
-        return math.tan(self.delta_max) / self.wheelbase
-
-    @property
-    def combined(self) -> bool:
-        """Elliptic (combined) acceleration limits instead of the paper's box."""
-        return self.limits == "ellipse"
-
-
-@dataclass(frozen=True)
-class OptimizerConfig:
-    """CMA-ES raceline optimisation settings.
-
-    Attributes:
-      n_control: number of NURBS control points.
-      degree: NURBS degree (3: C2 racelines).
-      n_samples: samples of u in [0, 1) used by the objective.
-      popsize: CMA-ES population (0: tutorial default 4 + 3 ln D).
-      sigma0: global CMA-ES step size multiplying the per-block stds below.
-      std_control: initial std of the control points [m].
-      std_weight: initial std of the log-weights [-].
-      std_knot: initial std of the knot-spacing logits [-].
-      lambda_dist: weight of the wall-clearance penalty [s/m^2].
-      lambda_curv: weight of the curvature penalty [s m^2].
-      generations: CMA-ES generations.
-      block: generations per compiled block (progress/checkpoint granularity).
-      seed: random seed.
-      dense_factor: the dense re-check uses dense_factor * n_samples samples.
-      polish_steps: optax gradient steps after CMA-ES (0: none).
-      dtype: "float32" or "float64" for the objective.
-      init: path the first curve follows: "mincurv" (minimum curvature) or "centerline".
-    """
-
-    n_control: int = 24
-    degree: int = 3
-    n_samples: int = 1000
-    popsize: int = 0
-    sigma0: float = 1.0
-    std_control: float = 0.15
-    std_weight: float = 0.05
-    std_knot: float = 0.05
-    lambda_dist: float = 1.0e6
-    lambda_curv: float = 1.0e4
-    generations: int = 300
-    block: int = 50
-    seed: int = 0
-    dense_factor: int = 10
-    polish_steps: int = 5000
-    dtype: str = "float32"
-    init: str = "mincurv"
-
-
-@dataclass(frozen=True)
-class AdaptConfig:
-    """Closed-loop adaptation settings (blame regions and the Kalman-like map update).
-
-    Attributes:
-      laps: laps driven after the static phase.
-      generations_per_lap: warm CMA-ES generations on the updated map between laps.
-      polish_steps: gradient-polish steps after them (0: none).
-      map_resolution: constraint-map cell size [m].
-      e_th: tracking-error threshold [m] between progressive and conservative updates.
-      e_max: conservative errors saturate here [m] (a slide's length is not a measure of
-        the missing grip).
-      relative_progress: exponent r of the progressive step ``M += K e M^r`` (1: relative,
-        so a cell lowered after a failure creeps back slowly; 0: the paper's additive step).
-      w_plus: gain of errors below e_th [1/m] (positive: raise the limits).
-      w_minus: gain of errors at or above e_th [1/m] (negative: lower the limits).
-      R: measurement-noise variance of the map update.
-      Q: process-noise variance added at each update.
-      V0: initial variance of every cell.
-      radius: cells within this distance [m] of a blame-region point are updated.
-      M_min, M_max: bounds of the scale factors.
-      max_region: longest blame region [m] (caps regions when a_par rarely changes sign).
-      scenario: friction scenario name or file.
-      error_form: "margin" (default: w_plus * (e_th - e_hat) below e_th) or "paper"
-        (w_plus * e_hat); see jaxrace.feedback.
-      spread: where conservative (negative) errors go: "corridor" (default: every cell
-        across the corridor within ``radius`` along the track of a blamed point, so the
-        next plan cannot dodge a lowered patch by moving sideways into cells still at
-        the prior) or "radius" (the paper: cells within ``radius``, as positive errors).
-      gate_by_utilisation: scale positive errors by the share of its acceleration limits
-        the reference used at each sample (``feedback.limit_utilisation``): only samples
-        planned at the limit can prove that more grip is there.
-      limits: acceleration-limit model of the closed loop, static phase included:
-        "ellipse" (default: a tyre's combined limit, ``(a_par/A)^2 + (a_perp/B)^2 <= 1``),
-        "box" (the paper's separate bounds) or "vehicle" (``vehicle.limits``). The box
-        grants both limits at once (1.23x the lateral limit combined), so at grip near
-        the nominal limits corners where braking and turning overlap fail without any
-        tracking-error warning on the lap before; with the ellipse the error rises first.
-      failure_backoff: after a lap that crashed or reached ``e_th`` anywhere, the gain of
-        all later progressive steps is multiplied by this (1: off). Under uniform grip all
-        corners near the limit rise together; lowering only the one that failed lets the
-        next one cross a lap later, so without it medium grip crashed on alternate laps.
-    """
-
-    laps: int = 10
-    generations_per_lap: int = 50
-    polish_steps: int = 1500
-    map_resolution: float = 0.25
-    e_th: float = 0.10
-    e_max: float = 0.30
-    relative_progress: float = 1.0
-    w_plus: float = 1.0
-    w_minus: float = -4.0
-    R: float = 0.05
-    Q: float = 0.001
-    V0: float = 0.1
-    radius: float = 0.5
-    M_min: float = 0.1
-    M_max: float = 2.0
-    max_region: float = 6.0
-    scenario: str = "high"
-    error_form: str = "margin"
-    spread: str = "corridor"
-    gate_by_utilisation: bool = True
-    limits: str = "ellipse"
-    failure_backoff: float = 0.5
-    explore: float = 0.0
-
-
-@dataclass(frozen=True)
-class SimConfig:
-    """The simulated car and its tracking controller (the planner never reads these).
-
-    The car's wheelbase and steering limit are ``[vehicle] wheelbase`` and
-    ``delta_max`` (one car); everything else about it is here.
-
-    Attributes:
-      plant: "kinematic" (default: the MPC's own model with a friction circle),
-        "st_pacejka" (dynamic single-track with Magic-Formula tyres that saturate at
-        mu Fz, so the car slides before it crashes) or "st" (CommonRoad's and
-        f1tenth_gym's linear tyres, which never saturate); ``jaxrace.plant``. The
-        dynamic plants are not the default yet: the kinematic MPC tracks them with
-        0.1-0.25 m errors on the demo track and the static raceline crashes (issue note).
-      dt: plant integration step [s] (RK4); substeps: plant steps per controller step
-        (controller period ``dt * substeps``, default 20 Hz).
-      lap_budget: the simulator runs at most ``lap_budget`` times the static raceline's
-        planned lap time (a lap not finished by then counts as not completed).
-      mpc_horizon: MPC prediction steps; mpc_dt: their length [s]; mpc_iterations:
-        Gauss-Newton (iLQR) iterations per control step.
-      q_pos, q_head, q_v: MPC weights on position [1/m^2], heading [1/rad^2], speed [s^2/m^2];
-      r_da, r_ddd: on input changes; r_a, r_dd: on the inputs; w_bound: on bound violations.
-      lr: distance of the rear axle from the centre of gravity [m] (lf = wheelbase - lr).
-      width, length: the car's footprint [m] (a crash is the car's body touching a wall).
-      delta_dot_max: steering-rate limit [rad/s]; a_max: acceleration limit [m/s^2];
-      v_switch: speed above which the positive acceleration limit falls as
-        a_max v_switch / v [m/s] (0: off); speed_min, speed_max: the car's speed range [m/s].
-      grip_knee: demand ratio (of the friction circle) where the kinematic plant's tyre
-        saturation starts.
-      C_Sf, C_Sr: cornering stiffness per unit load and friction [1/rad]; h: CoG height [m];
-      mass [kg]; inertia: yaw moment of inertia [kg m^2] (f1tenth_gym's car).
-      tyre_C, tyre_E: Magic-Formula shape and curvature factors (B = C_S / C per axle, so
-        the small-slip slope equals the linear tyre's; ``jaxrace.plant.PlantParams``).
-      v_kin: below this speed [m/s] the dynamic plants use the kinematic equations.
-      max_yaw_rate [rad/s], max_beta [rad]: a spin is flagged beyond these.
-      delay_steps: controller steps between a command and the plant applying it (a real
-        car: 1 at 20 Hz).
-      noise_pos [m], noise_heading [rad], noise_steer [rad], noise_speed [m/s]: standard
-        deviations of the Gaussian noise on what the controller sees (0: exact; a real
-        car: about 0.02 m, 1 deg = 0.01745 rad, 0, 0.05 m/s).
-    """
-
-    plant: str = "kinematic"
-    dt: float = 0.01
-    substeps: int = 5
-    lap_budget: float = 3.0
-    mpc_horizon: int = 20
-    mpc_dt: float = 0.05
-    mpc_iterations: int = 2
-    q_pos: float = 20.0
-    q_head: float = 1.0
-    q_v: float = 1.0
-    r_da: float = 1e-3
-    r_ddd: float = 1e-3
-    r_a: float = 0.0
-    r_dd: float = 1e-4
-    w_bound: float = 1e3
-    lr: float = 0.17145
-    width: float = 0.31
-    length: float = 0.58
-    delta_dot_max: float = 3.2
-    a_max: float = 9.51
-    v_switch: float = 0.0
-    speed_min: float = -5.0
-    speed_max: float = 20.0
-    grip_knee: float = 0.9
-    C_Sf: float = 4.718
-    C_Sr: float = 5.4562
-    h: float = 0.074
-    mass: float = 3.74
-    inertia: float = 0.04712
-    tyre_C: float = 1.5
-    tyre_E: float = 0.0
-    v_kin: float = 0.5
-    max_yaw_rate: float = 8.0
-    max_beta: float = 0.8
-    delay_steps: int = 0
-    noise_pos: float = 0.0
-    noise_heading: float = 0.0
-    noise_steer: float = 0.0
-    noise_speed: float = 0.0
-
-
-@dataclass(frozen=True)
-class Config:
-    """Everything a run needs; ``Config()`` is the built-in default."""
-
-    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
-    optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
-    adapt: AdaptConfig = field(default_factory=AdaptConfig)
-    sim: SimConfig = field(default_factory=SimConfig)
-
+from jaxrace.config_sections import (AdaptConfig, Config, ConfigError, OptimizerConfig,  # noqa: F401
+                                     SimConfig, VehicleConfig)
 
 _SECTIONS = {"vehicle": VehicleConfig, "optimizer": OptimizerConfig, "adapt": AdaptConfig,
              "sim": SimConfig}
@@ -283,7 +41,7 @@ _NONNEGATIVE = {
                   "polish_steps"},
     "adapt": {"laps", "generations_per_lap", "polish_steps", "w_plus", "Q", "M_min",
               "relative_progress", "explore"},
-    "sim": {"q_pos", "q_head", "q_v", "r_da", "r_ddd", "r_a", "r_dd", "w_bound", "v_switch",
+    "sim": {"q_pos", "q_head", "q_v", "r_da", "r_ddd", "r_a", "r_dd", "w_bound", "disturbance_gain", "disturbance_lateral", "disturbance_yaw", "v_switch",
             "delay_steps", "noise_pos", "noise_heading", "noise_steer", "noise_speed"},
 }
 #: Plants the simulator offers (``[sim] plant``).
@@ -335,7 +93,14 @@ def validate(config: Config, source: str = "config") -> Config:
         for key in _NONNEGATIVE[section]:
             if not getattr(obj, key) >= 0:
                 raise ConfigError(f"{source}: [{section}] {key} must be >= 0, got {getattr(obj, key)!r}")
-    opt = config.optimizer
+    _validate_optimizer(config.optimizer, source)
+    _validate_vehicle_adapt(config, source)
+    _validate_sim(config, source)
+    return config
+
+
+def _validate_optimizer(opt: OptimizerConfig, source: str) -> None:
+    """[optimizer]: choices, the closed curve's minimum size, the size caps."""
     if opt.degree < 1:
         raise ConfigError(f"{source}: [optimizer] degree must be >= 1, got {opt.degree}")
     if opt.n_control < opt.degree + 2:
@@ -347,6 +112,19 @@ def validate(config: Config, source: str = "config") -> Config:
         raise ConfigError(f"{source}: [optimizer] dtype must be 'float32' or 'float64', got {opt.dtype!r}")
     if opt.init not in ("mincurv", "centerline"):
         raise ConfigError(f"{source}: [optimizer] init must be 'mincurv' or 'centerline', got {opt.init!r}")
+    if opt.n_control > MAX_CONTROL_POINTS:
+        raise ConfigError(f"{source}: [optimizer] n_control must be <= {MAX_CONTROL_POINTS} "
+                          f"(a CMA-ES covariance of dimension 4 n = {4 * opt.n_control} needs "
+                          f"{(4 * opt.n_control) ** 2 * 8 / 2 ** 30:.1f} GiB and an "
+                          f"eigendecomposition per generation), got {opt.n_control}")
+    if opt.n_samples * opt.dense_factor > MAX_SAMPLES * 10 or opt.n_samples > MAX_SAMPLES:
+        raise ConfigError(f"{source}: [optimizer] n_samples must be <= {MAX_SAMPLES} and "
+                          f"n_samples * dense_factor <= {MAX_SAMPLES * 10}, got "
+                          f"{opt.n_samples} x {opt.dense_factor}")
+
+
+def _validate_vehicle_adapt(config: Config, source: str) -> None:
+    """[vehicle] and [adapt]: choices and the ranges the feedback needs."""
     if config.vehicle.delta_max >= math.pi / 2:
         raise ConfigError(f"{source}: [vehicle] delta_max must be below pi/2 rad, got {config.vehicle.delta_max}")
     if config.vehicle.limits not in ("box", "ellipse"):
@@ -369,15 +147,10 @@ def validate(config: Config, source: str = "config") -> Config:
     if ad.map_resolution < MIN_MAP_RESOLUTION:
         raise ConfigError(f"{source}: [adapt] map_resolution must be >= {MIN_MAP_RESOLUTION} m, "
                           f"got {ad.map_resolution}")
-    if opt.n_control > MAX_CONTROL_POINTS:
-        raise ConfigError(f"{source}: [optimizer] n_control must be <= {MAX_CONTROL_POINTS} "
-                          f"(a CMA-ES covariance of dimension 4 n = {4 * opt.n_control} needs "
-                          f"{(4 * opt.n_control) ** 2 * 8 / 2 ** 30:.1f} GiB and an "
-                          f"eigendecomposition per generation), got {opt.n_control}")
-    if opt.n_samples * opt.dense_factor > MAX_SAMPLES * 10 or opt.n_samples > MAX_SAMPLES:
-        raise ConfigError(f"{source}: [optimizer] n_samples must be <= {MAX_SAMPLES} and "
-                          f"n_samples * dense_factor <= {MAX_SAMPLES * 10}, got "
-                          f"{opt.n_samples} x {opt.dense_factor}")
+
+
+def _validate_sim(config: Config, source: str) -> None:
+    """[sim]: the plant, the car's geometry and the controller's ranges."""
     sim = config.sim
     if sim.plant not in PLANTS:
         raise ConfigError(f"{source}: [sim] plant must be one of {', '.join(map(repr, PLANTS))}, "
@@ -387,11 +160,13 @@ def validate(config: Config, source: str = "config") -> Config:
                           f"{config.vehicle.wheelbase}, got {sim.lr}")
     if not sim.tyre_E <= 1.0:
         raise ConfigError(f"{source}: [sim] tyre_E must be <= 1 (the Magic Formula), got {sim.tyre_E}")
+    for key in ("disturbance_gain", "disturbance_lateral", "disturbance_yaw"):
+        if not getattr(sim, key) <= 1.0:
+            raise ConfigError(f"{source}: [sim] {key} must be in [0, 1], got {getattr(sim, key)}")
     if sim.delay_steps > 20:
         raise ConfigError(f"{source}: [sim] delay_steps must be <= 20, got {sim.delay_steps}")
     if not sim.speed_min < sim.speed_max:
         raise ConfigError(f"{source}: [sim] speed_min must be below speed_max")
-    return config
 
 
 def from_dict(data: dict, source: str = "config", base: Config | None = None) -> Config:

@@ -42,6 +42,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxrace.config import SimConfig as _S  # every default below is written once, there
+from jaxrace.mpc_riccati import backward_pass, stage_step  # noqa: F401 (re-exported)
 from jaxrace.reference import Reference, RefPoint, reference_at
 from jaxrace.vehicle import VehicleParams, ks_step
 
@@ -56,9 +58,9 @@ class MPCConfig(NamedTuple):
         kept if none lowers the cost).
     """
 
-    horizon: int = 20
-    dt: float = 0.05
-    gn_iters: int = 2
+    horizon: int = _S.mpc_horizon
+    dt: float = _S.mpc_dt
+    gn_iters: int = _S.mpc_iterations
     alphas: tuple = (1.0, 0.5, 0.25)
 
 
@@ -68,23 +70,33 @@ class MPCWeights(NamedTuple):
     Attributes: q_pos [1/m^2], q_head [1/rad^2], q_v [s^2/m^2] on the predicted
     states; r_da, r_ddd on input changes between steps; r_a, r_dd on the inputs;
     w_bound on violations of the steering-angle and speed bounds.
+    ``disturbance_gain`` (in [0, 1]) is not a cost weight but the filter gain of the
+    disturbance estimate (``update_disturbance``; 0: off, the nominal model alone) and
+    ``disturbance_lateral`` / ``disturbance_yaw`` (0 or 1) its channels.
     """
 
-    q_pos: float = 20.0
-    q_head: float = 1.0
-    q_v: float = 1.0
-    r_da: float = 1e-3
-    r_ddd: float = 1e-3
-    r_a: float = 0.0
-    r_dd: float = 1e-4
-    w_bound: float = 1e3
+    q_pos: float = _S.q_pos
+    q_head: float = _S.q_head
+    q_v: float = _S.q_v
+    r_da: float = _S.r_da
+    r_ddd: float = _S.r_ddd
+    r_a: float = _S.r_a
+    r_dd: float = _S.r_dd
+    w_bound: float = _S.w_bound
+    disturbance_gain: float = _S.disturbance_gain
+    disturbance_lateral: float = _S.disturbance_lateral
+    disturbance_yaw: float = _S.disturbance_yaw
 
 
 class MPCState(NamedTuple):
-    """Carried between control steps: ``U`` (N, 2) last solution, ``u_prev`` (2,) input applied last."""
+    """Carried between control steps: ``U`` (N, 2) last solution, ``u_prev`` (2,) input applied
+    last, ``x_prev`` (5,) the state seen at the last step, ``d`` (2,) the disturbance estimate
+    [sideways drift of the rear axle m/s, yaw-rate offset rad/s]."""
 
     U: jnp.ndarray
     u_prev: jnp.ndarray
+    x_prev: jnp.ndarray
+    d: jnp.ndarray
 
 
 def horizon_reference(ref: Reference, t, config: MPCConfig) -> RefPoint:
@@ -125,12 +137,49 @@ def _input_weights(w: MPCWeights):
     return (jnp.stack([w.r_da, w.r_ddd]), jnp.stack([w.r_a, w.r_dd]))
 
 
-def rollout(x0, U, vehicle: VehicleParams, dt):
-    """Predicted states (N, 5) x_1..x_N of the nominal model from x0 (5,) under U (N, 2)."""
+def model_step(x, u, d, vehicle: VehicleParams, dt):
+    """The prediction model: the KS step plus the disturbance d (2,) held over the step,
+    a sideways drift d[0] [m/s] of the rear axle (across the heading at the step's start)
+    and a yaw-rate offset d[1] [rad/s]. d = 0 is ``ks_step`` exactly."""
+    xn = ks_step(x, u, vehicle, dt)
+    th = x[2]
+    zero = jnp.zeros_like(th)
+    return xn + dt * jnp.stack([-d[0] * jnp.sin(th), d[0] * jnp.cos(th), d[1], zero, zero])
+
+
+def rollout(x0, U, vehicle: VehicleParams, dt, d=None):
+    """Predicted states (N, 5) x_1..x_N of the model from x0 (5,) under U (N, 2) (d: (2,) disturbance)."""
+    d = jnp.zeros(2, U.dtype) if d is None else d
+
     def step(x, u):
-        xn = ks_step(x, u, vehicle, dt)
+        xn = model_step(x, u, d, vehicle, dt)
         return xn, xn
     return jax.lax.scan(step, x0, U)[1]
+
+
+#: The disturbance estimate is clipped here: [m/s] sideways, [rad/s] in yaw rate.
+DISTURBANCE_LIMIT = (2.0, 2.0)
+
+
+def update_disturbance(d, x_prev, u_prev, x, gain, mask, vehicle: VehicleParams, period):
+    """Offset-free MPC's disturbance estimate (Pannocchia & Rawlings 2003), per control step.
+
+    The nominal model's one-step prediction from the last seen state ``x_prev`` (5,) under
+    the input applied ``u_prev`` (2,) over ``period`` [s] is compared with the state seen
+    now ``x`` (5,); the residual across the predicted heading and in heading, per second,
+    is low-pass filtered into ``d`` (2,) with ``gain`` in [0, 1] (0: d stays 0), channels
+    where ``mask`` (2,) is 0 kept at 0. Why: a car with tyres drifts sideways and yaws
+    slower than ``v tan(delta) / L``; the kinematic model alone then tracks with a steady
+    offset (ST plant, 3 m circle at 5 m/s^2: 6.3 cm; with gain 0.03: 0.5 cm after 4 s).
+    """
+    pred = ks_step(x_prev, u_prev, vehicle, period)
+    th = pred[2]
+    r = x - pred
+    raw = jnp.stack([(-jnp.sin(th) * r[0] + jnp.cos(th) * r[1]) / period,
+                     ((r[2] + jnp.pi) % (2.0 * jnp.pi) - jnp.pi) / period])
+    lim = jnp.asarray(DISTURBANCE_LIMIT, d.dtype)
+    new = jnp.clip(d + gain * (raw * mask - d), -lim, lim)
+    return jnp.where(gain > 0, new, d)        # off: exactly the nominal model, NaN-safe
 
 
 def _cost(X, U, u_prev, p_ref, th_ref, v_ref, w, vehicle):
@@ -140,119 +189,11 @@ def _cost(X, U, u_prev, p_ref, th_ref, v_ref, w, vehicle):
     return jnp.sum(r * r) + jnp.sum(w_rate * dU * dU) + jnp.sum(w_mag * U * U)
 
 
-def ocp_cost(x0, U, u_prev, ref_h: RefPoint, w: MPCWeights, vehicle: VehicleParams, dt):
+def ocp_cost(x0, U, u_prev, ref_h: RefPoint, w: MPCWeights, vehicle: VehicleParams, dt, d=None):
     """The OCP objective for inputs U (N, 2) from x0 (5,) with horizon reference ref_h (N,): a scalar."""
-    X = rollout(x0, U, vehicle, dt)
+    X = rollout(x0, U, vehicle, dt, d)
     th = unwrap_heading(ref_h.heading, x0[2])
     return _cost(X, U, u_prev, ref_h.xy, th, ref_h.speed, w, vehicle)
-
-
-# ---------------------------------------------------------------------------
-# Small matrices as nested lists of scalars. Entries are Python numbers (known
-# structural zeros and ones, skipped at trace time) or traced scalars; under
-# vmap every traced entry becomes one (B,) vector, so a Riccati step compiles to
-# a few fused elementwise loops over the laps. XLA on CPU runs the batched tiny
-# dot_generals that vmap makes of ``@`` (and stacked (B, 7, 7) slices) some
-# 5-40x slower than this form.
-# ---------------------------------------------------------------------------
-
-def _const(a, value):
-    return isinstance(a, (int, float)) and a == value
-
-
-def _mul(a, b):
-    if _const(a, 0) or _const(b, 0):
-        return 0.0
-    if _const(a, 1):
-        return b
-    if _const(b, 1):
-        return a
-    return a * b
-
-
-def _add(a, b):
-    if _const(a, 0):
-        return b
-    if _const(b, 0):
-        return a
-    return a + b
-
-
-def _dot(xs, ys):
-    out = 0.0
-    for x, y in zip(xs, ys):
-        out = _add(out, _mul(x, y))
-    return out
-
-
-def _smm(a, b):
-    cols = list(zip(*b))
-    return [[_dot(row, col) for col in cols] for row in a]
-
-
-def _smv(a, v):
-    return [_dot(row, v) for row in a]
-
-
-def _st(a):
-    return [list(col) for col in zip(*a)]
-
-
-def _sadd(*ms):
-    out = ms[0]
-    for m in ms[1:]:
-        out = [[_add(x, y) for x, y in zip(r, q)] for r, q in zip(out, m)]
-    return out
-
-
-def _vadd(*vs):
-    out = vs[0]
-    for v in vs[1:]:
-        out = [_add(x, y) for x, y in zip(out, v)]
-    return out
-
-
-def _hold(tree, one):
-    """Divide the traced entries by a runtime 1.0 (exact): XLA does not duplicate a division
-    into its consumers, so each entry is computed once instead of inside every later entry."""
-    return jax.tree.map(lambda e: e if isinstance(e, (int, float)) else e / one, tree)
-
-
-def _dense(m, dtype):
-    """Nested list -> array (traced or constant entries)."""
-    return jnp.stack([jnp.stack([jnp.asarray(e, dtype) for e in row]) for row in m])
-
-
-def stage_step(Quu, Qu, lo, hi):
-    """Projected Newton step of one stage QP  min 0.5 k'Quu k + Qu'k  s.t. lo <= k <= hi (2-D).
-
-    An input at a bound whose gradient points out of the box is held there
-    (active); the Newton step is taken in the others and clipped into the box.
-    This is one iteration of Bertsekas' projected Newton method: the backward
-    pass stays a plain Riccati recursion, and the outer iterations (with the
-    line search) converge to the constrained optimum, where the active set is
-    exact. Scalar entries (see the note on small matrices).
-
-    Args:
-      Quu: 2 x 2 nested list, positive definite; Qu, lo, hi: length-2 lists with
-        lo <= 0 <= hi (the box of the step around the current inputs).
-    Returns:
-      (k, free, inv): the step [k0, k1], the free masks [f0, f1] as 0/1 floats,
-      and the inverse of the free block of Quu (2 x 2, identity on held inputs).
-    """
-    f = []
-    for i in range(2):
-        tol = 1e-6 * (hi[i] - lo[i])
-        held = ((lo[i] >= -tol) & (Qu[i] > 0)) | ((hi[i] <= tol) & (Qu[i] < 0))
-        f.append(1.0 - held.astype(Qu[i].dtype))
-    q00 = Quu[0][0] * f[0] + (1.0 - f[0])
-    q11 = Quu[1][1] * f[1] + (1.0 - f[1])
-    q01 = Quu[0][1] * f[0] * f[1]
-    det = q00 * q11 - q01 * q01
-    inv = [[q11 / det, -q01 / det], [-q01 / det, q00 / det]]
-    g = [Qu[0] * f[0], Qu[1] * f[1]]
-    k = [jnp.clip(-(inv[i][0] * g[0] + inv[i][1] * g[1]) * f[i], lo[i], hi[i]) for i in range(2)]
-    return k, f, inv
 
 
 def _state_derivatives(x, p_ref, th_ref, v_ref, w: MPCWeights, vehicle: VehicleParams):
@@ -272,7 +213,7 @@ def _state_derivatives(x, p_ref, th_ref, v_ref, w: MPCWeights, vehicle: VehicleP
     return g, h
 
 
-def _linearise(x0, U, X, u_prev, p_ref, th_ref, v_ref, w, vehicle, dt):
+def _linearise(x0, U, X, u_prev, p_ref, th_ref, v_ref, w, vehicle, dt, d):
     """Model Jacobians and cost derivatives along (X, U): the inputs of ``backward_pass``.
 
     Returns a tuple of (N, ...) arrays: J (N, 5, 3), the derivatives of
@@ -286,7 +227,7 @@ def _linearise(x0, U, X, u_prev, p_ref, th_ref, v_ref, w, vehicle, dt):
     eye = jnp.eye(5, dtype=U.dtype)
 
     def jac(x, u):   # five forward-mode directions instead of a dense 5 x 7 Jacobian
-        tangent = lambda e: jax.jvp(lambda z: ks_step(z[:5], z[5:], vehicle, dt),  # noqa: E731
+        tangent = lambda e: jax.jvp(lambda z: model_step(z[:5], z[5:], d, vehicle, dt),  # noqa: E731
                                     (jnp.concatenate([x, u]),),
                                     (jnp.concatenate([jnp.zeros(2, x.dtype), e]),))[1][:3]
         return jax.vmap(tangent)(eye)
@@ -295,88 +236,7 @@ def _linearise(x0, U, X, u_prev, p_ref, th_ref, v_ref, w, vehicle, dt):
     return Jm, g, h, U - Uprev
 
 
-def backward_pass(lin, U, lo, hi, w: MPCWeights, dt: float, mu_reg: float = 1e-6):
-    """Riccati recursion of the Gauss-Newton LQ subproblem with projected stage steps (box-DDP).
-
-    Augmented state ``z = [x (5), u_prev (2)]`` so that the input-rate cost is a
-    stage cost. Structure of the nominal KS step used here (checked in the
-    tests against the dense Jacobian): x and y enter nothing (translation
-    invariance), theta enters only x and y, delta and v move by dt * input.
-
-    Args:
-      lin: output of ``_linearise``; U: (N, 2) inputs; lo, hi: (2,) input box;
-      w: weights; dt: step [s] (static).
-    Returns:
-      k (N, 2) feed-forward steps (U + k inside the box) and K (N, 2, 7)
-      feedback gains, zero in the rows of inputs held at a bound.
-    """
-    Jm, g, h, du = lin
-    wr = [w.r_da, w.r_ddd]
-    wm = [w.r_a, w.r_dd]
-    n = U.shape[0]
-    zero = jnp.zeros_like(g[0, 0])
-    # stage k carries the state cost of x_k (k >= 1); x_N is the terminal cost
-    g_st = jnp.concatenate([jnp.zeros_like(g[:1]), g[:-1]])
-    h_st = jnp.concatenate([jnp.zeros_like(h[:1]), h[:-1]])
-    Vz0 = [g[-1, i] for i in range(5)] + [zero, zero]
-    Vzz0 = [[h[-1, i] if i == j and i < 5 else zero for j in range(7)] for i in range(7)]
-
-    def step(carry, inp):
-        Vz_a, Vzz_a = carry
-        jm, gs, hs, d, u = inp          # jm[i, r]: d(x, y, theta)_r / d(theta, delta, v, a, ddot)_i
-        one = 1.0 + 0.0 * hs[0]          # a runtime 1.0 that XLA cannot fold (see _hold)
-        Vz = [Vz_a[i] for i in range(7)]
-        Vzz = [[Vzz_a[i, j] for j in range(7)] for i in range(7)]
-        A = [[1.0, 0.0, jm[0, 0], jm[1, 0], jm[2, 0], 0.0, 0.0],
-             [0.0, 1.0, jm[0, 1], jm[1, 1], jm[2, 1], 0.0, 0.0],
-             [0.0, 0.0, 1.0, jm[1, 2], jm[2, 2], 0.0, 0.0],
-             [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
-             [0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0],
-             [0.0] * 7, [0.0] * 7]
-        B = [[jm[3, 0], jm[4, 0]], [jm[3, 1], jm[4, 1]], [jm[3, 2], jm[4, 2]],
-             [0.0, dt], [dt, 0.0], [1.0, 0.0], [0.0, 1.0]]
-        lz = [gs[i] for i in range(5)] + [-wr[0] * d[0], -wr[1] * d[1]]
-        lu = [wr[0] * d[0] + wm[0] * u[0], wr[1] * d[1] + wm[1] * u[1]]
-        lzz = [[hs[i] if (i == j and i < 5) else (wr[i - 5] if i == j else 0.0)
-                for j in range(7)] for i in range(7)]
-        luz = [[0.0] * 5 + [-wr[0], 0.0], [0.0] * 6 + [-wr[1]]]
-        luu = [[wr[0] + wm[0] + mu_reg, 0.0], [0.0, wr[1] + wm[1] + mu_reg]]
-
-        At, Bt = _st(A), _st(B)
-        Qz = _vadd(lz, _smv(At, Vz))
-        Qu = _vadd(lu, _smv(Bt, Vz))
-        VA = _hold(_smm(Vzz, A), one)
-        Qzz = _sadd(lzz, _smm(At, VA))
-        Quz = _sadd(luz, _smm(Bt, VA))
-        Quu = _sadd(luu, _smm(Bt, _smm(Vzz, B)))
-        Qz, Qu, Qzz, Quz, Quu = _hold((Qz, Qu, Qzz, Quz, Quu), one)
-        kk, (f0, f1), inv = stage_step(Quu, Qu, [lo[0] - u[0], lo[1] - u[1]],
-                                       [hi[0] - u[0], hi[1] - u[1]])
-        # feedback only in the free inputs
-        Kf = _smm(inv, [[e * f0 for e in Quz[0]], [e * f1 for e in Quz[1]]])
-        K = _hold([[-e * f0 for e in Kf[0]], [-e * f1 for e in Kf[1]]], one)
-        Kt, Quzt = _st(K), _st(Quz)
-        Vz = _vadd(Qz, _smv(Kt, _smv(Quu, kk)), _smv(Kt, Qu), _smv(Quzt, kk))
-        KQ = _hold(_smm(Kt, Quu), one)
-        # Vzz is symmetric: build the upper triangle and mirror it
-        Vzz_new = [[None] * 7 for _ in range(7)]
-        for i in range(7):
-            for j in range(i, 7):
-                e = _add(Qzz[i][j], _add(_dot(KQ[i], [K[0][j], K[1][j]]),
-                                         _add(_dot(Kt[i], [Quz[0][j], Quz[1][j]]),
-                                              _dot(Quzt[i], [K[0][j], K[1][j]]))))
-                Vzz_new[i][j] = Vzz_new[j][i] = e
-        dtype = U.dtype
-        out = (jnp.stack(kk), _dense(K, dtype))
-        return (jnp.stack([jnp.asarray(e, dtype) for e in Vz]), _dense(Vzz_new, dtype)), out
-
-    dtype = U.dtype
-    init = (jnp.stack([jnp.asarray(e, dtype) for e in Vz0]), _dense(Vzz0, dtype))
-    _, (k, K) = jax.lax.scan(step, init, (Jm, g_st, h_st, du, U), reverse=True, length=n)
-    return k, K
-
-
-def _forward(x0, u_prev, U, X, k, K, alpha, lo, hi, vehicle, dt):
+def _forward(x0, u_prev, U, X, k, K, alpha, lo, hi, vehicle, dt, d):
     """Closed-loop rollout u = clip(U + alpha k + K (z - z_bar)) of the nominal model: (U_new, X_new)."""
     Zbar = jnp.concatenate([jnp.concatenate([x0[None], X[:-1]]),
                             jnp.concatenate([u_prev[None], U[:-1]])], -1)
@@ -387,14 +247,14 @@ def _forward(x0, u_prev, U, X, k, K, alpha, lo, hi, vehicle, dt):
         dz = jnp.concatenate([x, up]) - zb
         fb = sum(KK[:, j] * dz[j] for j in range(7))        # unrolled: see the note above
         u = jnp.clip(ub + alpha * kk + fb, lo, hi)
-        xn = ks_step(x, u, vehicle, dt)
+        xn = model_step(x, u, d, vehicle, dt)
         return (xn, u), (u, xn)
 
     return jax.lax.scan(step, (x0, u_prev), (U, k, K, Zbar))[1]
 
 
 def solve(x0, U, u_prev, ref_h: RefPoint, w: MPCWeights, vehicle: VehicleParams,
-          config: MPCConfig, iters=None):
+          config: MPCConfig, iters=None, d=None):
     """Run the fixed budget of iLQR (Gauss-Newton) iterations from the initial guess U.
 
     Args:
@@ -402,6 +262,7 @@ def solve(x0, U, u_prev, ref_h: RefPoint, w: MPCWeights, vehicle: VehicleParams,
       u_prev: (2,) input applied last; ref_h: horizon reference (N,).
       iters: iteration count (default ``config.gn_iters``); may be a traced
         integer, so that one compiled solver serves every budget.
+      d: (2,) disturbance of the prediction model (``model_step``; default 0).
     Returns:
       (U, cost): improved inputs (N, 2) and their OCP cost.
     """
@@ -411,15 +272,16 @@ def solve(x0, U, u_prev, ref_h: RefPoint, w: MPCWeights, vehicle: VehicleParams,
     th_ref = unwrap_heading(ref_h.heading, x0[2])
     alphas = jnp.array(config.alphas, U.dtype)
     cost = lambda X, Uc: _cost(X, Uc, u_prev, ref_h.xy, th_ref, ref_h.speed, w, vehicle)  # noqa: E731
-    X = rollout(x0, U, vehicle, dt)
+    d = jnp.zeros(2, U.dtype) if d is None else jnp.asarray(d, U.dtype)
+    X = rollout(x0, U, vehicle, dt, d)
     J0 = cost(X, U)
 
     def iteration(_, carry):
         U, X, J = carry
-        lin = _linearise(x0, U, X, u_prev, ref_h.xy, th_ref, ref_h.speed, w, vehicle, dt)
+        lin = _linearise(x0, U, X, u_prev, ref_h.xy, th_ref, ref_h.speed, w, vehicle, dt, d)
         k, K = backward_pass(lin, U, lo, hi, w, dt)
-        Uc, Xc = jax.vmap(_forward, (None, None, None, None, None, None, 0, None, None, None, None))(
-            x0, u_prev, U, X, k, K, alphas, lo, hi, vehicle, dt)
+        Uc, Xc = jax.vmap(_forward, (None, None, None, None, None, None, 0) + (None,) * 5)(
+            x0, u_prev, U, X, k, K, alphas, lo, hi, vehicle, dt, d)
         Jc = jax.vmap(cost)(Xc, Uc)
         best = jnp.argmin(Jc)
         # keep the current inputs unless a step lowers the cost (monotone)
@@ -443,18 +305,28 @@ def init_state(x0, ref: Reference, t0, vehicle: VehicleParams, config: MPCConfig
     """Warm start for the first control step at time t0 [s]: the reference feed-forward."""
     lo, hi = _bounds(vehicle, ref.xy.dtype)
     U = jnp.clip(feedforward(x0, horizon_reference(ref, t0, config), vehicle, config), lo, hi)
-    return MPCState(U=U, u_prev=U[0])
+    return MPCState(U=U, u_prev=U[0], x_prev=jnp.asarray(x0, U.dtype), d=jnp.zeros(2, U.dtype))
 
 
 def mpc_step(state: MPCState, x, ref: Reference, t, w: MPCWeights, vehicle: VehicleParams,
-             config: MPCConfig):
+             config: MPCConfig, period=None):
     """One control step at time t [s] from state x (5,).
+
+    ``period``: time [s] since the last step (default ``config.dt``), for the
+    disturbance estimate (``update_disturbance``, on when ``w.disturbance_gain > 0``).
 
     Returns:
       (u, new_state, cost): the input (2,) to apply now, the warm start for the
       next step (solution shifted by one step), the OCP cost reached.
     """
     ref_h = horizon_reference(ref, t, config)
-    U, J = solve(x, state.U, state.u_prev, ref_h, w, vehicle, config)
+    period = config.dt if period is None else period
+    x = jnp.asarray(x, state.U.dtype)
+    mask = jnp.stack([jnp.asarray(w.disturbance_lateral, x.dtype),
+                      jnp.asarray(w.disturbance_yaw, x.dtype)])
+    d = update_disturbance(state.d, state.x_prev, state.u_prev, x, w.disturbance_gain, mask,
+                           vehicle, period)
+    d = jnp.where(t > 0, d, state.d)          # no previous step at the first one
+    U, J = solve(x, state.U, state.u_prev, ref_h, w, vehicle, config, d=d)
     shifted = jnp.concatenate([U[1:], U[-1:]])
-    return U[0], MPCState(U=shifted, u_prev=U[0]), J
+    return U[0], MPCState(U=shifted, u_prev=U[0], x_prev=x, d=d), J

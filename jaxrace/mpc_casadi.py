@@ -18,7 +18,7 @@ import numpy as np
 from jaxrace.mpc import MPCConfig, MPCWeights, feedforward, horizon_reference, unwrap_heading
 from jaxrace.vehicle import VehicleParams
 
-_NW = 8  # number of weights in MPCWeights
+_NW = 8  # the cost weights: MPCWeights' first 8 fields (the disturbance estimate is not the OCP's)
 
 
 def _ks(x, u, wheelbase):
@@ -115,7 +115,7 @@ class CasadiMPC:
         x0 = np.asarray(x0, float)
         th = np.asarray(unwrap_heading(np.asarray(ref_h.heading, float), x0[2]))
         p = np.concatenate([x0, np.asarray(u_prev, float), np.asarray(ref_h.xy, float).T.reshape(-1, order="F"),
-                            th, np.asarray(ref_h.speed, float), np.asarray(w, float),
+                            th, np.asarray(ref_h.speed, float), np.asarray(tuple(w)[:_NW], float),
                             [veh.wheelbase, veh.delta_max, veh.v_min, veh.v_max]])
         lbx, ubx = self._bounds(veh)
         if U_init is not None or self._guess is None:

@@ -113,7 +113,9 @@ def mpc_weights(config: Config) -> MPCWeights:
     """The MPC's cost weights from [sim]."""
     s = config.sim
     return MPCWeights(q_pos=s.q_pos, q_head=s.q_head, q_v=s.q_v, r_da=s.r_da, r_ddd=s.r_ddd,
-                      r_a=s.r_a, r_dd=s.r_dd, w_bound=s.w_bound)
+                      r_a=s.r_a, r_dd=s.r_dd, w_bound=s.w_bound,
+                      disturbance_gain=s.disturbance_gain,
+                      disturbance_lateral=s.disturbance_lateral, disturbance_yaw=s.disturbance_yaw)
 
 
 def sim_settings(config: Config, n_steps: int) -> SimSettings:

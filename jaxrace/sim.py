@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxrace import plant as dyn
+from jaxrace.config import SimConfig as _S
 from jaxrace.grid import Grid, bilinear
 from jaxrace.mpc import MPCConfig, MPCWeights, init_state, mpc_step
 from jaxrace.plant import PlantParams
@@ -62,8 +63,8 @@ class SimSettings(NamedTuple):
       noise: add ``PlantParams``' observation noise to what the controller sees.
     """
 
-    dt: float = 0.01
-    substeps: int = 5
+    dt: float = _S.dt
+    substeps: int = _S.substeps
     n_steps: int = 480
     window: int = 32
     mpc: MPCConfig = MPCConfig()
@@ -274,7 +275,7 @@ def simulate(ref: Reference, friction: Grid, sdf: Grid, x0, vehicle: VehiclePara
         lap, (e_hat, i_min, valid) = _measure(lap, n, ref, config, pp)
         x = _observed(lap.x, config, pp)
         seen = dyn.noisy_observation(x, jax.random.fold_in(key, n), pp) if config.noise else x
-        u, mpc_new, _ = mpc_step(mpc, seen, ref, n * dt_c, weights, vehicle, config.mpc)
+        u, mpc_new, _ = mpc_step(mpc, seen, ref, n * dt_c, weights, vehicle, config.mpc, dt_c)
         mpc = jax.tree.map(lambda new, old: jnp.where(lap.ended, old, new), mpc_new, mpc)
         if config.delay > 0:
             u_plant, line = dyn.delay_push(line, u)
@@ -285,8 +286,15 @@ def simulate(ref: Reference, friction: Grid, sdf: Grid, x0, vehicle: VehiclePara
                 vs.at[n].set(valid))
         return n + 1, lap, mpc, line, u, bufs
 
-    n_end, lap, _, _, u_last, (xs, us, es, ims, vs) = jax.lax.while_loop(running, step, carry)
-    # after the end the car is frozen: what the remaining samples would have recorded
+    n_end, lap, _, _, u_last, bufs = jax.lax.while_loop(running, step, carry)
+    return _frozen_tail(lap, n_end, u_last, bufs, ref, config, pp)
+
+
+def _frozen_tail(lap: _Lap, n_end, u_last, bufs, ref: Reference, config: SimSettings, pp) -> LapResult:
+    """After the end the car is frozen: fill the samples from ``n_end`` on with what they
+    would have recorded (final state, last input, its error and closest sample)."""
+    xs, us, es, ims, vs = bufs
+    J = config.n_steps
     x_end = _observed(lap.x, config, pp)
     e_end, i_end, _, _ = closest_point(ref.xy, x_end[:2], lap.seg,
                                        max(config.window, ref.xy.shape[0] // 16)

@@ -193,3 +193,43 @@ def test_float32_solve_matches_float64(track_ref):
                                                           config=CFG)
     assert U32.dtype == jnp.float32 and np.isfinite(float(J32))
     np.testing.assert_allclose(np.asarray(U32), np.asarray(U64), atol=2e-3)
+
+
+def test_model_step_with_a_disturbance_keeps_the_riccati_structure_and_d0_is_ks_step():
+    """The disturbed model (offset-free MPC) adds theta-dependent terms to x, y only, so the
+    hard-coded zeros of backward_pass still hold; d = 0 is the nominal step bit for bit."""
+    rng = np.random.default_rng(1)
+    d = jnp.asarray([0.3, -0.2])
+    jac = jax.jit(jax.jacfwd(M.model_step, argnums=(0, 1)), static_argnums=4)
+    for _ in range(10):
+        x = jnp.asarray(rng.uniform([-10, -10, -4, -0.4, -2], [10, 10, 4, 0.4, 12]))
+        u = jnp.asarray(rng.uniform([-9, -3], [9, 3]))
+        A, B = (np.asarray(m) for m in jac(x, u, d, VP, CFG.dt))
+        np.testing.assert_array_equal(A[:, :2], np.eye(5)[:, :2])
+        np.testing.assert_array_equal(A[3:], np.eye(5)[3:])
+        np.testing.assert_array_equal(np.asarray(M.model_step(x, u, jnp.zeros(2), VP, CFG.dt)),
+                                      np.asarray(ks_step(x, u, VP, CFG.dt)))
+
+
+def test_disturbance_estimate_converges_to_a_constant_drift():
+    """A car that drifts sideways at 0.4 m/s and yaws 0.1 rad/s faster than the KS model
+    (straight, so the heading frame is the same at both ends of a step): the filtered
+    estimate converges to the true disturbance geometrically, (1 - gain)^n."""
+    truth = jnp.asarray([0.4, 0.1])
+    x = jnp.asarray([0.0, 0.0, 0.3, 0.0, 5.0])
+    u = jnp.zeros(2)
+    period = 0.05
+    d = jnp.zeros(2)
+    gain = 0.3
+    for _ in range(30):
+        x_next = ks_step(x, u, VP, period) + period * jnp.stack(
+            [-truth[0] * jnp.sin(x[2]), truth[0] * jnp.cos(x[2]), truth[1], 0.0, 0.0])
+        d = M.update_disturbance(d, x, u, x_next, gain, jnp.ones(2), VP, period)
+        x = x_next
+    # the yaw offset turns the heading, so the lateral channel sees a small frame change
+    np.testing.assert_allclose(np.asarray(d), np.asarray(truth), atol=0.02 + 0.7 ** 30)
+    off = M.update_disturbance(jnp.zeros(2), x, u, x + 1.0, 0.0, jnp.ones(2), VP, period)
+    np.testing.assert_array_equal(np.asarray(off), [0.0, 0.0])
+    masked = M.update_disturbance(jnp.zeros(2), x, u, x_next, 1.0, jnp.asarray([1.0, 0.0]), VP,
+                                  period)
+    assert float(masked[1]) == 0.0
