@@ -16,13 +16,14 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from jaxrace.config import AdaptConfig, VehicleConfig
 from jaxrace.grid import Grid, grid_lookup
 
 #: Default nominal limits [m/s^2]: the planning limits of ``jaxrace.config.VehicleConfig``.
-A_PAR_NOMINAL = 5.0
-A_PERP_NOMINAL = 7.0
+A_PAR_NOMINAL = VehicleConfig.a_par
+A_PERP_NOMINAL = VehicleConfig.a_perp
 #: Default initial variance of every node (``jaxrace.config.AdaptConfig.V0``).
-V0 = 0.1
+V0 = AdaptConfig.V0
 
 
 class ConstraintMap(NamedTuple):
@@ -45,7 +46,7 @@ class ConstraintMap(NamedTuple):
     a_perp_nominal: jnp.ndarray
 
     @classmethod
-    def create(cls, bounds, resolution: float = 0.25, M0: float = 1.0, V0: float = V0,
+    def create(cls, bounds, resolution: float = AdaptConfig.map_resolution, M0: float = 1.0, V0: float = V0,
                a_par_nominal: float = A_PAR_NOMINAL, a_perp_nominal: float = A_PERP_NOMINAL,
                pad: float = 1.0) -> "ConstraintMap":
         """A uniform map over a bounding box plus ``pad`` on every side.

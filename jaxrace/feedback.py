@@ -42,6 +42,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxrace.config import AdaptConfig as _A  # every default below is written once, there
+
 
 class FeedbackParams(NamedTuple):
     """Gains of the error feedback (arrays or floats, so they can be swept without recompiling).
@@ -62,15 +64,15 @@ class FeedbackParams(NamedTuple):
         speed, instead of crossing its true limit again a few laps later.
     """
 
-    e_th: float = 0.10
-    w_plus: float = 1.0
-    w_minus: float = -4.0
-    R: float = 0.05
-    Q: float = 0.001
-    M_min: float = 0.1
-    M_max: float = 2.0
-    e_max: float = 0.30
-    relative: float = 1.0
+    e_th: float = _A.e_th
+    w_plus: float = _A.w_plus
+    w_minus: float = _A.w_minus
+    R: float = _A.R
+    Q: float = _A.Q
+    M_min: float = _A.M_min
+    M_max: float = _A.M_max
+    e_max: float = _A.e_max
+    relative: float = _A.relative_progress
 
 
 class BlameResult(NamedTuple):

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrace import nurbs, timing
+from jaxrace.config import OptimizerConfig as _O, VehicleConfig as _V
 from jaxrace.constraint_map import ConstraintMap, scale_at
 from jaxrace.grid import bilinear
 
@@ -49,9 +50,10 @@ class ObjectiveParams(NamedTuple):
     lambda_curv: jnp.ndarray
 
     @classmethod
-    def create(cls, v_max: float = 10.0, wheelbase: float = 0.3302, delta_max: float = 0.4189,
-               margin: float = 0.3, lambda_dist: float = 1.0e6,
-               lambda_curv: float = 1.0e4) -> "ObjectiveParams":
+    def create(cls, v_max: float = _V.v_max, wheelbase: float = _V.wheelbase,
+               delta_max: float = _V.delta_max, margin: float = _V.margin,
+               lambda_dist: float = _O.lambda_dist,
+               lambda_curv: float = _O.lambda_curv) -> "ObjectiveParams":
         """Params from physical values (defaults: ``jaxrace.config`` defaults).
 
         kappa_max = tan(delta_max) / wheelbase. Raises ValueError naming a bad value.

@@ -74,6 +74,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxrace.config import SimConfig as _S, VehicleConfig as _V
 from jaxrace.grid import Grid, bilinear
 
 MODELS = ("st", "st_pacejka")
@@ -122,33 +123,33 @@ class PlantParams(NamedTuple):
     """
 
     mu: float = 1.0489
-    C_Sf: float = 4.718
-    C_Sr: float = 5.4562
-    lf: float = 0.15875
-    lr: float = 0.17145
-    h: float = 0.074
-    m: float = 3.74
-    I: float = 0.04712
-    s_min: float = -0.4189
-    s_max: float = 0.4189
-    sv_min: float = -3.2
-    sv_max: float = 3.2
-    v_switch: float = 7.319
-    a_max: float = 9.51
-    v_min: float = -5.0
-    v_max: float = 20.0
-    width: float = 0.31
-    length: float = 0.58
+    C_Sf: float = _S.C_Sf
+    C_Sr: float = _S.C_Sr
+    lf: float = _V.wheelbase - _S.lr
+    lr: float = _S.lr
+    h: float = _S.h
+    m: float = _S.mass
+    I: float = _S.inertia
+    s_min: float = -_V.delta_max
+    s_max: float = _V.delta_max
+    sv_min: float = -_S.delta_dot_max
+    sv_max: float = _S.delta_dot_max
+    v_switch: float = 7.319          # f1tenth_gym's ([sim] v_switch defaults to 0: off)
+    a_max: float = _S.a_max
+    v_min: float = _S.speed_min
+    v_max: float = _S.speed_max
+    width: float = _S.width
+    length: float = _S.length
     g: float = 9.81
-    B_f: float = 4.718 / 1.5
-    C_f: float = 1.5
-    E_f: float = 0.0
-    B_r: float = 5.4562 / 1.5
-    C_r: float = 1.5
-    E_r: float = 0.0
-    v_kin: float = 0.5
-    max_yaw_rate: float = 8.0
-    max_beta: float = 0.8
+    B_f: float = _S.C_Sf / _S.tyre_C
+    C_f: float = _S.tyre_C
+    E_f: float = _S.tyre_E
+    B_r: float = _S.C_Sr / _S.tyre_C
+    C_r: float = _S.tyre_C
+    E_r: float = _S.tyre_E
+    v_kin: float = _S.v_kin
+    max_yaw_rate: float = _S.max_yaw_rate
+    max_beta: float = _S.max_beta
     noise_pos: float = 0.02
     noise_heading: float = math.radians(1.0)
     noise_steer: float = 0.0

@@ -32,6 +32,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from jaxrace import path as _path
+from jaxrace.config import VehicleConfig as _V
 from jaxrace.path import periodic_spline_operators, periodic_spline_sampler  # noqa: F401  (re-exported)
 from jaxrace.speed_profile_jax import speed_profile_jax  # noqa: F401  (re-exported)
 
@@ -47,14 +48,14 @@ class Limits(NamedTuple):
       a_perp_max: lateral acceleration limit [m/s^2].
       friction: "box" (separate bounds, the paper's model) or "ellipse".
 
-    Defaults are the reference setting of the project's issue 5 (a_par 5, a_perp 7,
-    v_max 10), which the minimum-time reference lap times were computed with.
+    Defaults are ``[vehicle]``'s (a_par 5, a_perp 7, v_max 10, box: the reference setting
+    the minimum-time reference lap times were computed with).
     """
 
-    v_max: float = 10.0
-    a_par_max: float = 5.0
-    a_perp_max: float = 7.0
-    friction: str = "box"
+    v_max: float = _V.v_max
+    a_par_max: float = _V.a_par
+    a_perp_max: float = _V.a_perp
+    friction: str = _V.limits
 
 
 def limits_from_vehicle(vehicle, friction: str = "box") -> Limits:

@@ -49,7 +49,10 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from jaxrace.config import SimConfig, VehicleConfig
 from jaxrace.grid import Grid, bilinear
+
+_V, _S = VehicleConfig, SimConfig   # every default below is written once, there
 
 G = 9.81  # gravity [m/s^2]
 
@@ -67,18 +70,18 @@ class VehicleParams(NamedTuple):
       g: gravity [m/s^2]; grip_knee: demand ratio where tyre saturation starts.
     """
 
-    lf: float = 0.15875
-    lr: float = 0.17145
-    width: float = 0.31
-    length: float = 0.58
-    delta_max: float = 0.4189
-    delta_dot_max: float = 3.2
-    a_max: float = 9.51
-    v_switch: float = float("inf")
-    v_min: float = -5.0
-    v_max: float = 20.0
+    lf: float = _V.wheelbase - _S.lr
+    lr: float = _S.lr
+    width: float = _S.width
+    length: float = _S.length
+    delta_max: float = _V.delta_max
+    delta_dot_max: float = _S.delta_dot_max
+    a_max: float = _S.a_max
+    v_switch: float = _S.v_switch if _S.v_switch > 0 else float("inf")
+    v_min: float = _S.speed_min
+    v_max: float = _S.speed_max
     g: float = G
-    grip_knee: float = 0.9
+    grip_knee: float = _S.grip_knee
 
     @property
     def wheelbase(self):
