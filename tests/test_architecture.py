@@ -21,7 +21,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "jaxrace"
 ROOT = PACKAGE.parent
 
 MAX_MODULE_LINES = 450
-MAX_FUNCTION_LINES = 75
+MAX_FUNCTION_LINES = 65
 
 #: Modules exempt from the size limits for now: {path relative to the repository: reason}.
 #: Every entry is a module being split by its owner; delete the entry once it is split.

@@ -60,6 +60,24 @@ def run_ray(driver, address: str | None, retries: int) -> None:
             ray.shutdown()
 
 
+def _collect_oracles(driver, ray, oracles: dict) -> None:
+    """Hand every finished oracle task to the driver (a lost one is reported, not fatal)."""
+    ready, _ = ray.wait(list(oracles), num_returns=len(oracles), timeout=0)
+    for ref in ready:
+        t, s = oracles.pop(ref)
+        try:
+            result = ray.get(ref)
+        except Exception as exc:  # noqa: BLE001 - a lost oracle is no lost sweep
+            result = {"lap_time_s": None, "error": f"{type(exc).__name__}: {exc}"}
+        driver.oracle_done(t, s, result)
+
+
+def _track_failed(driver, t: int, error) -> None:
+    """Record a track whose task raised (its last three lines of traceback)."""
+    text = " | ".join(str(error).strip().splitlines()[-3:])
+    driver.failures.append(f"track {driver.plans[t].name}: {type(error).__name__}: {text}")
+
+
 def _ray_loop(driver, ray, retries: int) -> None:
     """Submit, stream events into a queue (a thread per task), handle them here; a lost
     worker (not an exception of the task) is resubmitted from the last finished lap."""
@@ -90,14 +108,7 @@ def _ray_loop(driver, ray, retries: int) -> None:
     try:
         while running or oracles:
             if oracles:
-                ready, _ = ray.wait(list(oracles), num_returns=len(oracles), timeout=0)
-                for ref in ready:
-                    t, s = oracles.pop(ref)
-                    try:
-                        result = ray.get(ref)
-                    except Exception as exc:  # noqa: BLE001 - a lost oracle is no lost sweep
-                        result = {"lap_time_s": None, "error": f"{type(exc).__name__}: {exc}"}
-                    driver.oracle_done(t, s, result)
+                _collect_oracles(driver, ray, oracles)
             try:
                 kind, t, item = events.get(timeout=0.2)
             except queue.Empty:
@@ -115,13 +126,11 @@ def _ray_loop(driver, ray, retries: int) -> None:
                 running.pop(t, None)
                 if t in driver.done_tracks:  # all its results are written: nothing is lost
                     continue
-                app_error = isinstance(item, ray.exceptions.RayTaskError)
-                if not app_error and tries[t] < retries:
+                if not isinstance(item, ray.exceptions.RayTaskError) and tries[t] < retries:
                     tries[t] += 1  # a lost worker: continue from the last finished lap
                     submit(t)
                 else:
-                    text = " | ".join(str(item).strip().splitlines()[-3:])
-                    driver.failures.append(f"track {driver.plans[t].name}: {type(item).__name__}: {text}")
+                    _track_failed(driver, t, item)
     finally:
         for gen in list(running.values()) + list(oracles):
             with contextlib.suppress(Exception):

@@ -322,6 +322,42 @@ class _Driver(ResumeMixin):
                            self.summary_rows(), dict(self.oracles), complete, self.stopped,
                            list(self.failures), list(self.run.warnings))
 
+def _write_identity(run, spec: SweepSpec, ident: dict) -> None:
+    """Refuse to resume a folder holding another sweep; write identity, config and sweep file."""
+    if run.resumed and run.file("identity.json").is_file():
+        have = json.loads(run.file("identity.json").read_text())
+        diff = checkpoint.identity_differences(have, ident)
+        if diff:
+            raise checkpoint.CheckpointError(
+                f"{run.path}: --resume: the sweep there is another sweep: " + "; ".join(diff)
+                + " (use another --out, or --overwrite)")
+    run.write_json("identity.json", ident)
+    run.write_text("config.toml", config_mod.dumps(spec.config))
+    run.write_text("sweep.toml", dumps_sweep(spec))
+
+
+def _finish(driver: "_Driver", run, plans: list, own: bool, plots: bool) -> SweepResult:
+    """Tables always; figures and the finished manifest only for a complete sweep, else the
+    folder is closed as stopped or failed (resumable)."""
+    complete = len(driver.done_tracks) == len(plans) and not driver.stopped
+    if driver.records:
+        driver.write_laps()
+    rows = driver.write_summary()
+    result = driver.result(complete and not any(f.startswith("track ") for f in driver.failures))
+    if result.complete:
+        if plots:
+            driver.figures(rows)
+        if own:
+            gains = [r["gain_pct"] for r in rows if math.isfinite(r["gain_pct"])]
+            run.finish({"cells": len(driver.cells), "laps": driver.laps,
+                        "best_gain_pct": max(gains) if gains else None,
+                        "crashes": int(sum(r["crashes"] for r in rows))})
+    elif own:
+        run.close("stopped" if driver.stopped else "failed",
+                  error="; ".join(driver.failures) or None)
+    return result
+
+
 def run_sweep(spec: SweepSpec, out, *, resume: bool = False, overwrite: bool = False,
               executor: str = "local", ray_address: str | None = None, ray_retries: int = 1,
               on_lap: Callable | None = None, stop=None, plots: bool = True,
@@ -354,16 +390,7 @@ def run_sweep(spec: SweepSpec, out, *, resume: bool = False, overwrite: bool = F
     own = not isinstance(out, RunDir)
     run = prepare_out_dir(out, resume=resume, overwrite=overwrite, kind="sweep") if own else out
     try:
-        if run.resumed and run.file("identity.json").is_file():
-            have = json.loads(run.file("identity.json").read_text())
-            diff = checkpoint.identity_differences(have, ident)
-            if diff:
-                raise checkpoint.CheckpointError(
-                    f"{run.path}: --resume: the sweep there is another sweep: " + "; ".join(diff)
-                    + " (use another --out, or --overwrite)")
-        run.write_json("identity.json", ident)
-        run.write_text("config.toml", config_mod.dumps(spec.config))
-        run.write_text("sweep.toml", dumps_sweep(spec))
+        _write_identity(run, spec, ident)
         driver = _Driver(spec, plans, run, on_lap, stop, plots)
         if run.resumed:
             driver.load_resume()
@@ -371,22 +398,7 @@ def run_sweep(spec: SweepSpec, out, *, resume: bool = False, overwrite: bool = F
             executors.run_ray(driver, ray_address, ray_retries)
         else:
             executors.run_local(driver)
-        complete = len(driver.done_tracks) == len(plans) and not driver.stopped
-        if driver.records:
-            driver.write_laps()
-        rows = driver.write_summary()
-        result = driver.result(complete and not any(f.startswith("track ") for f in driver.failures))
-        if result.complete:
-            if plots:
-                driver.figures(rows)
-            if own:
-                gains = [r["gain_pct"] for r in rows if math.isfinite(r["gain_pct"])]
-                run.finish({"cells": len(driver.cells), "laps": driver.laps,
-                            "best_gain_pct": max(gains) if gains else None,
-                            "crashes": int(sum(r["crashes"] for r in rows))})
-        elif own:
-            run.close("stopped" if driver.stopped else "failed",
-                      error="; ".join(driver.failures) or None)
+        result = _finish(driver, run, plans, own, plots)
         return result._replace(warnings=list(run.warnings))
     except BaseException as exc:
         if own and not run.closed:
