@@ -30,7 +30,8 @@ _SECTIONS = {"vehicle": VehicleConfig, "optimizer": OptimizerConfig, "adapt": Ad
 _POSITIVE = {
     "vehicle": {"v_max", "a_par", "a_perp", "wheelbase", "delta_max"},
     "optimizer": {"n_samples", "sigma0", "std_control", "generations", "block", "dense_factor"},
-    "adapt": {"map_resolution", "e_th", "e_max", "R", "V0", "radius", "M_max", "max_region"},
+    "adapt": {"map_resolution", "e_th", "e_max", "R", "V0", "radius", "M_max", "max_region",
+              "grip_window"},
     "sim": {"dt", "substeps", "lap_budget", "mpc_horizon", "mpc_dt", "mpc_iterations", "lr",
             "width", "length", "delta_dot_max", "a_max", "speed_max", "grip_knee", "C_Sf", "C_Sr",
             "h", "mass", "inertia", "tyre_C", "v_kin", "max_yaw_rate", "max_beta"},
@@ -138,6 +139,11 @@ def _validate_vehicle_adapt(config: Config, source: str) -> None:
         raise ConfigError(f"{source}: [adapt] limits must be 'ellipse', 'box' or 'vehicle', got {ad.limits!r}")
     if not 0.0 < ad.failure_backoff <= 1.0:
         raise ConfigError(f"{source}: [adapt] failure_backoff must be in (0, 1], got {ad.failure_backoff}")
+    if ad.conservative not in ("slide", "grip"):
+        raise ConfigError(f"{source}: [adapt] conservative must be 'slide' or 'grip', got {ad.conservative!r}")
+    for key in ("grip_safety", "grip_min_cut"):
+        if not 0.0 <= getattr(ad, key) < 1.0:
+            raise ConfigError(f"{source}: [adapt] {key} must be in [0, 1), got {getattr(ad, key)}")
     if ad.spread not in ("corridor", "radius"):
         raise ConfigError(f"{source}: [adapt] spread must be 'corridor' or 'radius', got {ad.spread!r}")
     if ad.w_minus >= 0:

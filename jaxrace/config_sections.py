@@ -132,6 +132,11 @@ class AdaptConfig:
         all later progressive steps is multiplied by this (1: off). Under uniform grip all
         corners near the limit rise together; lowering only the one that failed lets the
         next one cross a lap later, so without it medium grip crashed on alternate laps.
+      explore: the planner optimises on ``M + explore sqrt(V)`` (optimism where unsure).
+      conservative: size of the update where the car failed: "slide" (the paper's
+        ``w_minus * e_hat``, saturating at e_max) or "grip" (``feedback.grip_errors``: the cell
+        moves toward the grip the car executed in the last ``grip_window`` seconds before it
+        failed, times ``1 - grip_safety``, and by at least ``grip_min_cut`` of M).
     """
 
     laps: int = 10
@@ -157,6 +162,10 @@ class AdaptConfig:
     limits: str = "ellipse"
     failure_backoff: float = 0.5
     explore: float = 0.0
+    conservative: str = "slide"
+    grip_window: float = 0.5
+    grip_safety: float = 0.05
+    grip_min_cut: float = 0.05
 
 
 @dataclass(frozen=True)

@@ -148,7 +148,7 @@ def modulated_error(e_hat, e_th, w_plus, w_minus, form: str = "margin", e_max=ma
 
 
 def blame(ref_a_par, e_hat, i_min, valid, params: FeedbackParams, max_region: int,
-          crashed=False, form: str = "margin", utilisation=None):
+          crashed=False, form: str = "margin", utilisation=None, conservative=None):
     """Attribute the executed lap's errors to reference samples through blame regions.
 
     Args:
@@ -167,6 +167,9 @@ def blame(ref_a_par, e_hat, i_min, valid, params: FeedbackParams, max_region: in
         tracked well says nothing about grip above them, so it must not raise them
         (otherwise cells where the car is slow for other reasons, e.g. next to a
         lowered patch, creep up lap after lap until a plan uses them and fails).
+      conservative: optional (J,) errors (< 0) that replace the conservative branch
+        ``w_minus * e_hat`` where a sample fails (``grip_errors``: sized by the grip that
+        was missing instead of by how far the car slid).
 
     Returns:
       BlameResult.
@@ -178,6 +181,8 @@ def blame(ref_a_par, e_hat, i_min, valid, params: FeedbackParams, max_region: in
     e_eff = jnp.where(jnp.logical_and(crashed, last_valid),
                       jnp.maximum(e_hat, params.e_th), e_hat)
     e = modulated_error(e_eff, params.e_th, params.w_plus, params.w_minus, form, params.e_max)
+    if conservative is not None:
+        e = jnp.where(e_eff >= params.e_th, jnp.minimum(conservative, 0.0), e)
     length = jnp.minimum(jnp.mod(i_min - i_tr, k), max_region)        # (J,)
     offset = jnp.mod(jnp.arange(k)[None, :] - (i_min - length)[:, None], k)  # (J, K)
     covers = jnp.logical_and(offset <= length[:, None], valid[:, None])
@@ -206,6 +211,47 @@ def limit_utilisation(speed, curvature, a_par, a_par_max, a_perp_max, combined: 
     if combined:
         return jnp.sqrt(r_par * r_par + r_perp * r_perp)
     return jnp.maximum(r_par, r_perp)
+
+
+def executed_grip(states, valid, period, a_par_nominal, a_perp_nominal, combined: bool,
+                  window: int):
+    """(J,) the largest share of the nominal limits the car *executed* over the last
+    ``window`` controller samples: ``max_{k in (j - window, j]} rho_k`` with
+    ``rho = |(a_par / A, a_perp / B)|`` (ellipse) or its max-norm (box), A, B the nominal limits.
+
+    The executed accelerations are central differences at controller rate of the seen
+    states (J, 5) [x, y, theta, delta, v]: ``a_par = dv/dt``, ``a_perp = v dtheta/dt``
+    (``period`` [s] between samples); samples not ``valid`` count 0. In units of the map's
+    scale factor M, rho is the grip the car really had while it was failing: a tyre that
+    saturates caps the executed accelerations at what the road gives.
+    """
+    v, th = states[:, 4], states[:, 2]
+    dv = (jnp.roll(v, -1) - jnp.roll(v, 1)) / (2.0 * period)
+    dth = jnp.roll(th, -1) - jnp.roll(th, 1)
+    dth = (dth + jnp.pi) % (2.0 * jnp.pi) - jnp.pi
+    a_perp = v * dth / (2.0 * period)
+    inner = valid & jnp.roll(valid, 1) & jnp.roll(valid, -1)
+    inner = inner.at[0].set(False).at[-1].set(False)     # no wrap-around across the lap's ends
+    r_par = jnp.abs(dv) / a_par_nominal
+    r_perp = jnp.abs(a_perp) / a_perp_nominal
+    rho = jnp.sqrt(r_par * r_par + r_perp * r_perp) if combined else jnp.maximum(r_par, r_perp)
+    rho = jnp.where(inner, rho, 0.0)
+    shifted = [jnp.concatenate([jnp.zeros(s, rho.dtype), rho[:rho.shape[0] - s]]) for s in range(window)]
+    return jnp.max(jnp.stack(shifted), axis=0)
+
+
+def grip_errors(grip, M_planned, safety, min_cut):
+    """(J,) conservative errors sized by the missing grip: ``(1 - safety) grip - M``, at
+    most ``-min_cut M`` (a failure always lowers the map a little, also where it came from
+    something the executed accelerations do not show).
+
+    Args: grip (J,) ``executed_grip``; M_planned (J,) the map's scale factor at each
+    sample's closest reference point; safety, min_cut: fractions in [0, 1).
+
+    With the Kalman gain K the cell moves ``K`` of the way to the grip measured, so one
+    failure at low grip lowers the map to what the car achieved, not to ``M_min``.
+    """
+    return jnp.minimum((1.0 - safety) * grip - M_planned, -min_cut * M_planned)
 
 
 def window_halfwidth(radius: float, resolution: float) -> int:

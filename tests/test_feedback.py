@@ -1,4 +1,5 @@
 """Blame regions and the map update against a literal pure-Python transcription of the paper."""
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -231,3 +232,46 @@ def test_map_update_reports_the_failed_cells():
     assert failed.any() and (updated & ~failed).any()
     assert np.all(M1[failed] < 1.0) and np.all(M1[updated & ~failed] > 1.0)
     assert not np.any(failed & ~updated)
+
+
+def test_executed_grip_on_a_circle_is_the_lateral_acceleration_over_the_nominal_limit():
+    """Constant speed v on a circle of radius R: a_perp = v^2 / R, a_par = 0, so the executed
+    share of the nominal limits is v^2 / (R B) (ellipse and box alike); invalid samples and
+    the lap's two ends (no central difference) count 0 before the trailing window."""
+    R, v, period = 3.0, 4.0, 0.05
+    t = np.arange(60) * period
+    phi = v * t / R
+    states = np.stack([R * np.cos(phi), R * np.sin(phi), phi + np.pi / 2, np.zeros_like(t),
+                       np.full_like(t, v)], -1)
+    valid = np.ones(60, bool)
+    valid[40:] = False
+    for combined in (True, False):
+        rho = np.asarray(fb.executed_grip(jnp.asarray(states), jnp.asarray(valid), period, 5.0, 7.0,
+                                          combined, window=1))
+        np.testing.assert_allclose(rho[1:39], v * v / R / 7.0, rtol=1e-6)
+        assert rho[0] == 0.0 and np.all(rho[39:] == 0.0)
+    held = np.asarray(fb.executed_grip(jnp.asarray(states), jnp.asarray(valid), period, 5.0, 7.0,
+                                       True, window=5))
+    np.testing.assert_allclose(held[39:43], v * v / R / 7.0, rtol=1e-6)   # the window: j-4..j
+    assert held[43] == 0.0
+
+
+def test_grip_errors_move_toward_the_executed_grip_and_always_cut_a_little():
+    grip = jnp.asarray([0.6, 1.02, 1.5])
+    M = jnp.asarray([1.0, 1.0, 1.0])
+    e = np.asarray(fb.grip_errors(grip, M, safety=0.05, min_cut=0.05))
+    np.testing.assert_allclose(e, [0.95 * 0.6 - 1.0, -0.05, -0.05], rtol=1e-6)
+
+
+def test_blame_uses_the_given_conservative_errors_where_samples_fail():
+    k, j = 40, 10
+    a_par = jnp.where(jnp.arange(k) < 20, 1.0, -1.0)
+    e_hat = jnp.asarray([0.0] * 8 + [0.2, 0.05])
+    i_min = jnp.arange(j) * 2 + 10
+    params = fb.FeedbackParams()
+    cons = jnp.full((j,), -0.25)
+    res = fb.blame(a_par, e_hat, i_min, jnp.ones(j, bool), params, 40, conservative=cons)
+    ref = fb.blame(a_par, e_hat, i_min, jnp.ones(j, bool), params, 40)
+    assert float(res.modulated[8]) == -0.25                    # the failing sample
+    assert float(ref.modulated[8]) == pytest.approx(-4.0 * 0.2)
+    np.testing.assert_array_equal(np.asarray(res.modulated[:8]), np.asarray(ref.modulated[:8]))
