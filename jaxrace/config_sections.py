@@ -208,7 +208,8 @@ class SimConfig:
       v_kin: below this speed [m/s] the dynamic plants use the kinematic equations.
       max_yaw_rate [rad/s], max_beta [rad]: a spin is flagged beyond these.
       delay_steps: controller steps between a command and the plant applying it (a real
-        car: 1 at 20 Hz).
+        car: 1 at 20 Hz). delay_compensation: the MPC plans from the seen state predicted over
+        the inputs still in the delay line (``jaxrace.sim.SimSettings.compensate``).
       noise_pos [m], noise_heading [rad], noise_steer [rad], noise_speed [m/s]: standard
         deviations of the Gaussian noise on what the controller sees (0: exact; a real
         car: about 0.02 m, 1 deg = 0.01745 rad, 0, 0.05 m/s).
@@ -252,6 +253,7 @@ class SimConfig:
     max_yaw_rate: float = 8.0
     max_beta: float = 0.8
     delay_steps: int = 0
+    delay_compensation: bool = True
     noise_pos: float = 0.0
     noise_heading: float = 0.0
     noise_steer: float = 0.0

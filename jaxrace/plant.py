@@ -380,6 +380,13 @@ def delay_push(line: DelayLine, u):
     return applied, line._replace(buffer=hist[1:])
 
 
+def delay_pending(line: DelayLine):
+    """The inputs already commanded that the plant has not applied yet, in the order it will:
+    ``(buffer (N, 2), pending (N,) bool)``; the last ``steps`` entries are pending."""
+    n = line.buffer.shape[0]
+    return line.buffer, jnp.arange(n) >= n - line.steps
+
+
 # ----------------------------------------------------------------------------- sensors
 
 

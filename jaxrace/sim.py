@@ -43,7 +43,7 @@ from jaxrace.grid import Grid, bilinear
 from jaxrace.mpc import MPCConfig, MPCWeights, init_state, mpc_step
 from jaxrace.plant import PlantParams
 from jaxrace.reference import Reference
-from jaxrace.vehicle import VehicleParams, plant_step
+from jaxrace.vehicle import VehicleParams, ks_step, plant_step
 
 PLANTS = ("kinematic",) + dyn.MODELS
 
@@ -61,6 +61,11 @@ class SimSettings(NamedTuple):
       delay: length of the input delay line in controller steps (the delay itself is
         ``PlantParams.delay_steps``, clipped to it; 0: no delay).
       noise: add ``PlantParams``' observation noise to what the controller sees.
+      compensate: with a delay, the MPC plans from the seen state predicted (its own KS
+        model) over the inputs still in the delay line, for the time they end: what a car's
+        controller does about a known actuation delay. Without it one 50 ms step of delay
+        makes the kinematic MPC lose the ST car within 2 s (hairpin at 40 % of the grip:
+        4 of 4 laps crash, 0 of 4 with it or without delay).
     """
 
     dt: float = _S.dt
@@ -71,6 +76,7 @@ class SimSettings(NamedTuple):
     plant: str = "kinematic"
     delay: int = 0
     noise: bool = False
+    compensate: bool = _S.delay_compensation
 
 
 class LapResult(NamedTuple):
@@ -275,7 +281,11 @@ def simulate(ref: Reference, friction: Grid, sdf: Grid, x0, vehicle: VehiclePara
         lap, (e_hat, i_min, valid) = _measure(lap, n, ref, config, pp)
         x = _observed(lap.x, config, pp)
         seen = dyn.noisy_observation(x, jax.random.fold_in(key, n), pp) if config.noise else x
-        u, mpc_new, _ = mpc_step(mpc, seen, ref, n * dt_c, weights, vehicle, config.mpc, dt_c)
+        if config.delay > 0 and config.compensate:
+            x_mpc, t_mpc = _predict_over_delay(seen, line, vehicle, dt_c), (n + line.steps) * dt_c
+        else:
+            x_mpc, t_mpc = seen, n * dt_c
+        u, mpc_new, _ = mpc_step(mpc, x_mpc, ref, t_mpc, weights, vehicle, config.mpc, dt_c)
         mpc = jax.tree.map(lambda new, old: jnp.where(lap.ended, old, new), mpc_new, mpc)
         if config.delay > 0:
             u_plant, line = dyn.delay_push(line, u)
@@ -288,6 +298,18 @@ def simulate(ref: Reference, friction: Grid, sdf: Grid, x0, vehicle: VehiclePara
 
     n_end, lap, _, _, u_last, bufs = jax.lax.while_loop(running, step, carry)
     return _frozen_tail(lap, n_end, u_last, bufs, ref, config, pp)
+
+
+def _predict_over_delay(x, line, vehicle: VehicleParams, period):
+    """The seen state x (5,) carried forward by the KS model over the pending inputs of the
+    delay line (``plant.delay_pending``), one controller period each."""
+    inputs, pending = dyn.delay_pending(line)
+
+    def step(xs, inp):
+        u, live = inp
+        return jnp.where(live, ks_step(xs, u, vehicle, period), xs), None
+
+    return jax.lax.scan(step, x, (inputs.astype(x.dtype), pending))[0]
 
 
 def _frozen_tail(lap: _Lap, n_end, u_last, bufs, ref: Reference, config: SimSettings, pp) -> LapResult:

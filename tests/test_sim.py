@@ -165,3 +165,30 @@ def test_dynamic_plant_delay_and_noise_in_the_simulator():
     np.testing.assert_array_equal(np.asarray(zero.states), np.asarray(clean.states))
     late = lap(delay=1)
     assert not np.allclose(np.asarray(late.states), np.asarray(clean.states))
+
+
+def test_delay_compensation_recovers_the_undelayed_tracking_on_the_kinematic_plant():
+    """On the MPC's own (kinematic) model the prediction over the delay line is exact, so a
+    50 ms input delay with compensation tracks as without delay (mm-level errors), while the
+    uncompensated MPC oscillates into a wall (measured: 4 of 4 laps crash on the hairpin)."""
+    from jaxrace import plant as dyn
+    from jaxrace import sim
+    from jaxrace.vehicle import uniform_friction
+
+    track = Track.builtin("hairpin")
+    ref = reference_from_path(jnp.asarray(track.xy), 0.4 * 9.81, 0.4 * 9.81, 20.0, n_samples=1000)
+    fr = uniform_friction(1.0, track.sdf_origin, np.array(track.sdf.shape) * track.sdf_resolution, 0.5)
+    sdf = Grid(jnp.asarray(track.sdf), jnp.asarray(track.sdf_origin), jnp.asarray(track.sdf_resolution))
+    x0 = sim.start_state(ref)
+
+    def lap(delay, compensate):
+        cfg = sim.SimSettings(n_steps=200, delay=delay, compensate=compensate)
+        out = sim.simulate_jit(ref, fr, sdf, x0, config=cfg,
+                               plant_params=dyn.PlantParams(delay_steps=float(delay)))
+        return out, float(np.max(np.asarray(out.e_hat)[np.asarray(out.valid)]))
+
+    _, e0 = lap(0, True)
+    comp, e1 = lap(1, True)
+    late, e2 = lap(1, False)
+    assert not bool(comp.crashed) and e1 < 2.0 * e0 + 0.005
+    assert bool(late.crashed) or e2 > 10.0 * e1
