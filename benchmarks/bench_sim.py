@@ -34,6 +34,7 @@ import numpy as np
 from jaxrace import mpc as M
 from jaxrace.grid import Grid
 from jaxrace.mpc_casadi import CasadiMPC
+from jaxrace.plant import PlantParams
 from jaxrace.reference import reference_from_path
 from jaxrace.scenarios import friction_field, parse_scenario
 from jaxrace.sim import SimSettings, simulate_batch, simulate_host, start_state
@@ -44,9 +45,12 @@ OUT = Path(__file__).resolve().parent / "results" / "bench_sim.json"
 LAP_S = 20.0
 
 
-def setup(track_name="hairpin", dtype=jnp.float32):
+DYNAMIC_GRIP = 0.4
+
+
+def setup(track_name="hairpin", dtype=jnp.float32, grip=0.6):
     track = Track.builtin(track_name)
-    ref = reference_from_path(track.xy, 0.6 * 9.81, 0.6 * 9.81, 20.0, n_samples=1000)
+    ref = reference_from_path(track.xy, grip * 9.81, grip * 9.81, 20.0, n_samples=1000)
     ref = jax.tree.map(lambda a: jnp.asarray(a, dtype), ref)
     sdf = Grid(jnp.asarray(track.sdf, dtype), jnp.asarray(track.sdf_origin, dtype),
                jnp.asarray(track.sdf_resolution, dtype))
@@ -78,15 +82,21 @@ def timed(fn, *args, repeats=2):
     return first, min(walls), min(cpus)
 
 
-def bench_batches(ref, sdf, fr, batches, repeats, gn_iters=2):
-    cfg = SimSettings(n_steps=int(LAP_S / 0.05), mpc=M.MPCConfig(gn_iters=gn_iters))
+def bench_batches(ref, sdf, fr, batches, repeats, gn_iters=2, plant="kinematic"):
+    """Laps/s of ``simulate_batch`` per batch size; ``plant``: "kinematic" or a dynamic ST plant
+    (f1tenth_gym's PlantParams; its 1-step input delay on, observation noise off)."""
+    dynamic = plant != "kinematic"
+    cfg = SimSettings(n_steps=int(LAP_S / 0.05), mpc=M.MPCConfig(gn_iters=gn_iters), plant=plant,
+                      delay=1 if dynamic else 0)
     rows = []
     for b in batches:
         refs, frs, x0s = batch_inputs(ref, fr, b)
-        fn = lambda r, f, x: simulate_batch(r, f, sdf, x, config=cfg)  # noqa: E731
+        fn = lambda r, f, x: simulate_batch(r, f, sdf, x, config=cfg, plant_params=PlantParams())  # noqa: E731
         first, wall, cpu = timed(fn, refs, frs, x0s, repeats=repeats)
         out = fn(refs, frs, x0s)
-        row = dict(batch=b, gn_iters=gn_iters, compile_and_first_s=first, run_wall_s=wall,
+        steps = int(np.max(np.sum(np.asarray(out.valid), axis=1)))
+        row = dict(batch=b, plant=plant, gn_iters=gn_iters, compile_and_first_s=first, run_wall_s=wall,
+                   plant_steps_per_s=steps * cfg.substeps * b / wall,
                    run_cpu_s=cpu, laps_per_s=b / wall, compile_s_est=max(first - wall, 0.0),
                    laps_completed=int(np.sum(np.asarray(out.lap_completed))),
                    steps_driven=int(np.max(np.sum(np.asarray(out.valid), axis=1))),
@@ -98,7 +108,8 @@ def bench_batches(ref, sdf, fr, batches, repeats, gn_iters=2):
                 row["xla_output_bytes"] = int(ma.output_size_in_bytes)
             row["result_bytes"] = int(sum(np.asarray(a).nbytes for a in out))
         rows.append(row)
-        print(f"batch {b:4d} gn={gn_iters}: {row['laps_per_s']:7.2f} laps/s (20 s budget)  run "
+        print(f"{plant:10s} batch {b:4d} gn={gn_iters}: {row['laps_per_s']:7.2f} laps/s (20 s budget), "
+              f"{row['plant_steps_per_s']:8.0f} plant steps/s, {row['crashed']} crashed, run "
               f"{wall:6.2f} s wall / {cpu:6.2f} s CPU, compile+first {first:5.1f} s")
     return rows
 
@@ -229,6 +240,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 16, 64, 256])
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--plants", nargs="+", default=["kinematic", "st", "st_pacejka"],
+                    help="plants of the batch rows (the MPC is kinematic for all)")
     ap.add_argument("--skip-casadi", action="store_true")
     ap.add_argument("--skip-step", action="store_true", help="no closed-loop lap-step rows")
     ap.add_argument("--step-batch", type=int, default=4, help="states of the loop.batch_step row")
@@ -248,6 +261,13 @@ def main():
                lap_seconds=LAP_S, controller_hz=20, plant_dt=0.01, horizon=20, track=track.name,
                quick=bool(args.quick))
     res["batches"] = bench_batches(ref, sdf, fr, args.batches, args.repeats)
+    # the dynamic plants on a reference at 40 % of the grip: at 60 % the kinematic MPC
+    # loses the ST car in the hairpin within 2 s (every lap crashes), which times nothing
+    _, ref_dyn, _, _ = setup(grip=DYNAMIC_GRIP)
+    res["dynamic_reference_grip"] = DYNAMIC_GRIP
+    res["batches_dynamic"] = [row for plant in args.plants if plant != "kinematic"
+                              for row in bench_batches(ref_dyn, sdf, fr, args.batches, args.repeats,
+                                                       plant=plant)]
     if 64 in args.batches:
         res["batch64_one_iteration"] = bench_batches(ref, sdf, fr, [64], args.repeats, gn_iters=1)
     res["mpc_step"] = bench_mpc_step(ref, [1] if args.quick else [1, 64], args.repeats)
@@ -260,9 +280,10 @@ def main():
         res["loop_step"]["peak_rss_bytes_after"] = \
             resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     res["load_avg_end"] = os.getloadavg()
-    base = res["batches"][0]["laps_per_s"]
-    for row in res["batches"]:
-        row["speedup_vs_batch1"] = row["laps_per_s"] / base
+    for rows in (res["batches"], res["batches_dynamic"]):
+        for row in rows:
+            first = next(r for r in rows if r["plant"] == row["plant"])
+            row["speedup_vs_batch1"] = row["laps_per_s"] / first["laps_per_s"]
     print(f"peak RSS {res['peak_rss_bytes'] / 2**30:.2f} GiB (whole process, incl. the largest batch)")
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(json.dumps(res, indent=2))
