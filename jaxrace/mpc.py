@@ -34,6 +34,12 @@ from large errors (a slide, an offset start) with 3-5x larger mean errors. The
 small matrices are nested lists of scalars (see below): the fastest form for
 XLA on CPU. With the default budget from a warm start the first
 input agrees with IPOPT on the same OCP to about 1e-3 (tests).
+
+Optional (``MPCWeights.disturbance_gain`` > 0, off by default): offset-free MPC, the
+prediction model ``model_step`` = KS step + a sideways drift and a yaw-rate offset
+estimated from the last step's residual (``update_disturbance``); it removes the steady
+offset a car with tyres leaves (ST plant, 3 m circle at 5 m/s^2: 6.3 cm -> 0.5 cm) but
+destabilises trail braking on f1tenth_gym's car, hence off.
 """
 from __future__ import annotations
 

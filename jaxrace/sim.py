@@ -27,6 +27,8 @@ through ``ref.xy``) and the closest reference sample ``i_min``.
   (``jaxrace.plant``). The controller sees the plant's kinematic state (``plant.observe``)
   plus seeded Gaussian noise (``SimSettings.noise``), and its input reaches the plant
   ``delay`` controller steps late; the tracking error is measured at the true rear axle.
+  With a delay the MPC plans from the seen state predicted over the inputs still in the
+  delay line (``SimSettings.compensate``, on by default).
 * The run ends at the first of the two; later samples are not valid and the
   car is frozen there (so nothing runs off the maps).
 """
