@@ -161,6 +161,20 @@ def _normal(v: Any) -> Any:
     return json.loads(json.dumps(v, allow_nan=False, sort_keys=True, default=str))
 
 
+def write_run_identity(run, ident: dict, flag: str = "--resume", there: str = "run",
+                       other: str = "problem", hint: str = "") -> None:
+    """Write ``identity.json`` into the run folder ``run`` (an ``outputs.RunDir``); when the
+    folder was resumed and holds another identity, raise CheckpointError naming each field
+    that differs: ``"<folder>: <flag>: the <there> there is another <other>: ...<hint>"``."""
+    if run.resumed and run.file("identity.json").is_file():
+        have = json.loads(run.file("identity.json").read_text())
+        diff = identity_differences(have, ident)
+        if diff:
+            raise CheckpointError(f"{run.path}: {flag}: the {there} there is another {other}: "
+                                  + "; ".join(diff) + hint)
+    run.write_json("identity.json", ident)
+
+
 def identity_differences(have: dict, expect: dict) -> list[str]:
     """Human lines naming each identity field that differs (``expect``'s fields, less the
     informational ones; ``shapes`` compares only the arrays ``expect`` names)."""

@@ -2,10 +2,8 @@
 static phase with its progress line, the checked output folder and the stop message."""
 from __future__ import annotations
 
-import json
 import sys
 
-from jaxrace.checkpoint import CheckpointError
 from jaxrace.cli_args import (_add_config_args, _add_out_args, _add_track_source, _print_written,
                               config_from_args, load_track)
 from jaxrace.run_callbacks import ProgressPrinter
@@ -38,13 +36,7 @@ def _open_run(args, kind: str, ident: dict):
 
     run = prepare_out_dir(args.out, resume=args.resume, overwrite=args.overwrite, kind=kind)
     try:
-        if run.resumed and run.file("identity.json").is_file():
-            have = json.loads(run.file("identity.json").read_text())
-            diff = checkpoint.identity_differences(have, ident)
-            if diff:
-                raise CheckpointError(f"{run.path}: --resume: the run there is another problem: "
-                                      + "; ".join(diff) + " (use another --out, or --overwrite)")
-        run.write_json("identity.json", ident)
+        checkpoint.write_run_identity(run, ident, hint=" (use another --out, or --overwrite)")
     except BaseException:
         run.close("failed")
         raise

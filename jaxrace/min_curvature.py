@@ -172,6 +172,19 @@ def linearised_curvature_sparse(xy, normal, alpha, linearisation: str = "exact")
     return g, b, e_mat, e_vec, z
 
 
+def _offset_bounds(lo, hi, alpha_ref, trust):
+    """(lbx, ubx) of the offsets: the corridor [lo, hi] within ``trust`` of ``alpha_ref``
+    (no trust region if None); ValueError if they leave no room anywhere."""
+    lbx, ubx = np.asarray(lo, float).copy(), np.asarray(hi, float).copy()
+    if trust is not None:
+        lbx = np.maximum(lbx, alpha_ref - trust)
+        ubx = np.minimum(ubx, alpha_ref + trust)
+    if np.any(lbx > ubx):
+        raise ValueError("solve_curvature_qp: empty bounds (lower > upper somewhere); "
+                         "is the margin larger than the half-width?")
+    return lbx, ubx
+
+
 def solve_curvature_qp_sparse(xy, normal, alpha, lo, hi, kappa_max: float | None = None,
                               linearisation: str = "exact", alpha_ref=None,
                               trust: float | None = None):
@@ -186,13 +199,7 @@ def solve_curvature_qp_sparse(xy, normal, alpha, lo, hi, kappa_max: float | None
 
     m = len(xy)
     g_mat, b_vec, e_mat, e_vec, z0 = linearised_curvature_sparse(xy, normal, alpha, linearisation)
-    lbx, ubx = np.asarray(lo, float).copy(), np.asarray(hi, float).copy()
-    if trust is not None:
-        lbx = np.maximum(lbx, alpha_ref - trust)
-        ubx = np.minimum(ubx, alpha_ref + trust)
-    if np.any(lbx > ubx):
-        raise ValueError("solve_curvature_qp: empty bounds (lower > upper somewhere); "
-                         "is the margin larger than the half-width?")
+    lbx, ubx = _offset_bounds(lo, hi, alpha_ref, trust)
     pinned = ubx - lbx <= 1e-12
     ubx = np.where(pinned, lbx + 1e-9, ubx)     # a zero-width corridor: pin (nearly) exactly
     # x = (alpha, Mx, My, r): H = 2 I on r; E z = e; r - G z = b
@@ -226,13 +233,7 @@ def solve_curvature_qp(a, b, lo, hi, kappa_max: float | None = None, solver: str
     m = a.shape[1]
     h = 2.0 * a.T @ a             # 0.5 a^T H a convention of casadi's conic interface
     g = 2.0 * a.T @ b
-    lbx, ubx = np.asarray(lo, float).copy(), np.asarray(hi, float).copy()
-    if trust is not None:
-        lbx = np.maximum(lbx, alpha_ref - trust)
-        ubx = np.minimum(ubx, alpha_ref + trust)
-    if np.any(lbx > ubx):
-        raise ValueError("solve_curvature_qp: empty bounds (lower > upper somewhere); "
-                         "is the margin larger than the half-width?")
+    lbx, ubx = _offset_bounds(lo, hi, alpha_ref, trust)
     if kappa_max is not None:
         amat, lba, uba = a, -kappa_max - b, kappa_max - b
     else:

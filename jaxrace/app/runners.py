@@ -4,7 +4,6 @@ and progress as events (``jaxrace.app.publishers``); plus the run-folder helpers
 """
 from __future__ import annotations
 
-import json
 import math
 import threading
 from pathlib import Path
@@ -25,18 +24,11 @@ def open_run(folder: Path, kind: str, ident: dict, resume: bool):
     """The job's output folder, checked and locked (``outputs.prepare_out_dir``), with its
     ``identity.json``; on resume the folder's run must be the same problem (as the CLI)."""
     from jaxrace import checkpoint
-    from jaxrace.checkpoint import CheckpointError
     from jaxrace.outputs import prepare_out_dir
 
     run = prepare_out_dir(folder, resume=resume, overwrite=False, kind=kind)
     try:
-        if run.resumed and run.file("identity.json").is_file():
-            have = json.loads(run.file("identity.json").read_text())
-            diff = checkpoint.identity_differences(have, ident)
-            if diff:
-                raise CheckpointError(f"{run.path}: resume: the run there is another problem: "
-                                      + "; ".join(diff))
-        run.write_json("identity.json", ident)
+        checkpoint.write_run_identity(run, ident, flag="resume")
     except BaseException:
         run.close("failed")
         raise

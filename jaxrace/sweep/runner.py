@@ -23,7 +23,6 @@ Folder layout::
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 import tempfile
@@ -324,14 +323,8 @@ class _Driver(ResumeMixin):
 
 def _write_identity(run, spec: SweepSpec, ident: dict) -> None:
     """Refuse to resume a folder holding another sweep; write identity, config and sweep file."""
-    if run.resumed and run.file("identity.json").is_file():
-        have = json.loads(run.file("identity.json").read_text())
-        diff = checkpoint.identity_differences(have, ident)
-        if diff:
-            raise checkpoint.CheckpointError(
-                f"{run.path}: --resume: the sweep there is another sweep: " + "; ".join(diff)
-                + " (use another --out, or --overwrite)")
-    run.write_json("identity.json", ident)
+    checkpoint.write_run_identity(run, ident, there="sweep", other="sweep",
+                                  hint=" (use another --out, or --overwrite)")
     run.write_text("config.toml", config_mod.dumps(spec.config))
     run.write_text("sweep.toml", dumps_sweep(spec))
 
