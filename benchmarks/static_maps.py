@@ -9,14 +9,23 @@ and the reference figures of the issue. Writes
 benchmarks/results/static_maps.json and .md.
 
     python benchmarks/static_maps.py [--maps f1_aut wall1 ...] [--generations N]
+        [--generated wiggle lobes] [--length 350]
+
+``--generated SHAPE ...`` adds closed tracks made here (``generated_track``: a radius
+``r(phi)`` of a few harmonics scaled to ``--length`` m, 0.9 m either side; no file) with the
+OCP on the same width corridor; their rows replace rows of the same name in the results
+(``--maps`` with no name runs only the generated tracks).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import time
 from pathlib import Path
+
+import numpy as np
 
 from jaxrace import export, optimize, plots
 from jaxrace.baselines.mintime import mintime
@@ -32,16 +41,46 @@ REFERENCE = {"f1_aut": (13.92, 17.60), "wall1": (12.65, 17.26), "Operngasse_9": 
              "levine": (9.57, 11.63), "JFR_racingv5": (12.04, 16.38)}
 
 
+#: Generated shapes: harmonics (k, cos amplitude, sin amplitude) of r(phi) / R0.
+SHAPES = {
+    "lobes": [(3, 0.22, 0.0), (5, 0.0, 0.08), (7, 0.04, 0.0)],     # tightest radius 6.9 m at 350 m
+    "wiggle": [(2, 0.25, 0.05), (6, 0.0, 0.07), (9, 0.03, 0.02)],  # tightest radius 3.7 m at 350 m
+}
+
+
+def generated_track(shape: str, length: float, half_width: float = 0.9, n: int = 2000) -> Track:
+    """A closed track of ``length`` m: centerline r(phi) (``SHAPES``), constant widths."""
+    phi = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
+    r = np.ones_like(phi)
+    for k, a, b in SHAPES[shape]:
+        r += a * np.cos(k * phi) + b * np.sin(k * phi)
+    xy = np.stack([r * np.cos(phi), r * np.sin(phi)], -1)
+    xy *= length / np.linalg.norm(np.roll(xy, -1, 0) - xy, axis=1).sum()
+    w = np.full(n, half_width)
+    return Track.from_arrays(xy, w, w, name=f"gen_{shape}_{int(round(length))}")
+
+
+def _num(value, fmt: str, unit: str = "") -> str:
+    """A table cell: the number formatted, or "-" where there is none."""
+    return "-" if value is None else f"{value:{fmt}}{unit}"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--maps", nargs="*", default=list(REFERENCE))
     ap.add_argument("--generations", type=int, default=300)
     ap.add_argument("--polish-steps", type=int, default=5000)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "static_maps"))
+    ap.add_argument("--generated", nargs="*", default=[], choices=list(SHAPES))
+    ap.add_argument("--length", type=float, default=350.0, help="length of generated tracks [m]")
     args = ap.parse_args()
     rows = []
-    for name in args.maps:
-        track = Track.from_map(SHARED / f"{name}.yaml")
+    tracks = [(name, lambda name=name: Track.from_map(SHARED / f"{name}.yaml"), "sdf")
+              for name in args.maps]
+    tracks += [(f"gen_{s}_{int(round(args.length))}", lambda s=s: generated_track(s, args.length),
+                "widths") for s in args.generated]
+    for name, make, walls in tracks:
+        track = make()
         n_control, n_samples = suggest_resolution(track)
         config = load(None, {"vehicle": {"v_max": 10.0, "a_par": 5.0, "a_perp": 7.0, "margin": 0.3},
                              "optimizer": {"generations": args.generations,
@@ -55,11 +94,16 @@ def main() -> None:
         export.write_raceline(result, track, run_dir)
         plots.save_raceline_figures(result, track, run_dir)
         t0 = time.perf_counter()
-        ocp = mintime(track, margin=0.3, walls="sdf", kappa_max=config.vehicle.kappa_max)
+        # a generated track's sdf is its width corridor; "widths" gives the OCP the same walls
+        # without a CasADi interpolant over a 100 m x 100 m grid (minutes to build)
+        ocp = mintime(track, margin=0.3, walls=walls, kappa_max=config.vehicle.kappa_max)
         ocp_wall = time.perf_counter() - t0
         centre = centerline_result(track).lap_time
-        ref_opt, ref_centre = REFERENCE.get(name, (float("nan"), float("nan")))
-        row = dict(map=name, length_m=track.length, n_control=config.optimizer.n_control,
+        print(f"{name}: ours {result.lap_time:.3f} s in {wall:.1f} s, OCP {ocp.lap_time:.3f} s",
+              flush=True)
+        ref_opt, ref_centre = REFERENCE.get(name, (None, None))
+        row = dict(map=name, length_m=track.length, wall_per_metre_s=wall / track.length,
+                   ocp_walls=walls, n_control=config.optimizer.n_control,
                    n_samples=config.optimizer.n_samples,
                    lap_time_s=result.lap_time, feasible=result.check.feasible,
                    min_clearance_m=result.check.min_clearance, initial_lap_time_s=result.initial_lap_time,
@@ -68,18 +112,24 @@ def main() -> None:
                    ocp_lap_time_s=ocp.lap_time, ocp_wall_s=ocp_wall, centerline_lap_time_s=centre,
                    issue_optimum_s=ref_opt, issue_centerline_s=ref_centre,
                    gap_to_ocp_pct=100 * (result.lap_time / ocp.lap_time - 1),
-                   gap_to_issue_optimum_pct=100 * (result.lap_time / ref_opt - 1))
+                   gap_to_issue_optimum_pct=None if ref_opt is None else 100 * (result.lap_time / ref_opt - 1))
         rows.append(row)
         print(json.dumps(row), flush=True)
     out = ROOT / "benchmarks" / "results"
     out.mkdir(parents=True, exist_ok=True)
+    old = json.loads((out / "static_maps.json").read_text()) if (out / "static_maps.json").is_file() else []
+    names = {r["map"] for r in rows}
+    rows = [r for r in old if r["map"] not in names] + rows   # a rerun replaces its rows only
     (out / "static_maps.json").write_text(json.dumps(rows, indent=2))
-    lines = ["| map | ours [s] | feasible | OCP (sdf walls, kappa_max) here [s] | gap | issue optimum [s] | gap | centerline [s] | generations | wall [s] |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| map | length [m] | ours [s] | feasible | OCP (kappa_max) here [s] | gap | issue optimum [s] | gap | centerline [s] | generations | wall [s] | wall per m [s] |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
-        lines.append(f"| {r['map']} | {r['lap_time_s']:.2f} | {r['feasible']} | {r['ocp_lap_time_s']:.2f} | "
-                     f"{r['gap_to_ocp_pct']:+.1f} % | {r['issue_optimum_s']:.2f} | {r['gap_to_issue_optimum_pct']:+.1f} % | "
-                     f"{r['centerline_lap_time_s']:.2f} | {r['generations']} | {r['wall_s']:.0f} |")
+        lines.append(f"| {r['map']} | {r['length_m']:.0f} | {r['lap_time_s']:.2f} | {r['feasible']} | "
+                     f"{r['ocp_lap_time_s']:.2f} ({r.get('ocp_walls', 'sdf')}) | "
+                     f"{r['gap_to_ocp_pct']:+.1f} % | {_num(r['issue_optimum_s'], '.2f')} | "
+                     f"{_num(r['gap_to_issue_optimum_pct'], '+.1f', ' %')} | "
+                     f"{r['centerline_lap_time_s']:.2f} | {r['generations']} | {r['wall_s']:.0f} | "
+                     f"{r['wall_s'] / r['length_m']:.2f} |")
     (out / "static_maps.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
