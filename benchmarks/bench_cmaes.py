@@ -100,6 +100,57 @@ def jaxrace_batch(n, lam, members, gens, block):
     return lambda: C.run_batch(sphere, x0, 0.3, generations=gens, **kw)
 
 
+def raceline_generations(generations: int = 1000, popsize: int = 64, n_samples: int = 1000):
+    """The static optimiser's own loop on the demo track: ``generations`` CMA-ES generations
+    of the raceline objective (kidney, 24 control points: dimension 96) at ``popsize`` x
+    ``n_samples`` in one compiled ``run_generations`` scan, after a compile run; and the
+    objective alone (``generations`` populations through ``problem.cost_fn()``) and the
+    CMA-ES update alone (the sphere in its place), so the split is measured."""
+    from jaxrace.config import load
+    from jaxrace.optimize import initial_theta
+    from jaxrace.problem import RacelineProblem
+    from jaxrace.track import Track
+
+    config = load(None, {"optimizer": {"popsize": popsize, "n_samples": n_samples}})
+    problem = RacelineProblem.create(config, Track.load("kidney"))
+    theta0 = np.asarray(initial_theta(problem), float)
+    n = theta0.size
+    params = C.default_params(n, popsize)
+    stop = C.default_stop(n, popsize, 1.0, max_generations=None, max_evaluations=None)
+    state0 = C.init(theta0, config.optimizer.sigma0, params, stds=np.asarray(problem.stds))
+    args = problem.objective_args()
+    key = jax.random.PRNGKey(0)
+
+    def scan(objective, objective_args):
+        fn = jax.jit(lambda st: C.run_generations(objective, st, params, stop, key, objective_args,
+                                                   length=generations,
+                                                   objective_dtype=problem.dtype)[0])
+        t = time.perf_counter()
+        jax.block_until_ready(fn(state0))
+        first = time.perf_counter() - t
+        t = time.perf_counter()
+        jax.block_until_ready(fn(state0))
+        return first, time.perf_counter() - t
+
+    cost = problem.cost_fn()
+    full_first, full = scan(cost, args)
+    _, update_only = scan(lambda x: sphere(x - jnp.asarray(theta0, x.dtype)), ())
+    X = jnp.asarray(np.asarray(C.ask(key, state0, params)), problem.dtype)
+    many = jax.jit(lambda X: jax.lax.map(lambda i: cost(X + 1e-6 * i, *args).sum(),
+                                         jnp.arange(generations, dtype=X.dtype)))
+    jax.block_until_ready(many(X))
+    t = time.perf_counter()
+    jax.block_until_ready(many(X))
+    objective_only = time.perf_counter() - t
+    row = dict(track="kidney", dimension=n, popsize=popsize, n_samples=n_samples,
+               generations=generations, compile_and_first_s=full_first, run_s=full,
+               objective_only_s=objective_only, update_only_s=update_only)
+    print(f"raceline: {generations} generations at popsize {popsize} x {n_samples} samples "
+          f"(dimension {n}): {full:.2f} s after compile (objective alone {objective_only:.2f} s, "
+          f"CMA-ES update alone {update_only:.2f} s; compile + first {full_first:.1f} s)")
+    return row
+
+
 def compile_time(fn):
     t = time.perf_counter()
     fn()
@@ -147,6 +198,7 @@ def main():
               f"pycma {t_pycma * 1e3:6.3f} ms/gen | cmaes {t_cmaes * 1e3:6.3f} ms/gen | "
               f"x{t_pycma / t_run:.1f} vs pycma | batch of 16: {gps:,.1f} gen/s "
               f"({16 * gps:,.0f} member-gen/s, compile {t_compile_b:.1f} s)", flush=True)
+    out["raceline"] = raceline_generations(200 if args.quick else 1000)
     out["machine"]["loadavg_end"] = os.getloadavg()
     path = Path(__file__).resolve().parent / "results" / "bench_cmaes.json"
     path.parent.mkdir(parents=True, exist_ok=True)
