@@ -175,6 +175,21 @@ def write_run_identity(run, ident: dict, flag: str = "--resume", there: str = "r
     run.write_json("identity.json", ident)
 
 
+def open_run_dir(folder, kind: str, ident: dict, *, resume: bool, overwrite: bool = False,
+                 flag: str = "--resume", hint: str = ""):
+    """The run's output folder, checked and locked before any work (``outputs.prepare_out_dir``),
+    with its ``identity.json`` (``write_run_identity``); closed as failed if that refuses it."""
+    from jaxrace.outputs import prepare_out_dir
+
+    run = prepare_out_dir(folder, resume=resume, overwrite=overwrite, kind=kind)
+    try:
+        write_run_identity(run, ident, flag=flag, hint=hint)
+    except BaseException:
+        run.close("failed")
+        raise
+    return run
+
+
 def identity_differences(have: dict, expect: dict) -> list[str]:
     """Human lines naming each identity field that differs (``expect``'s fields, less the
     informational ones; ``shapes`` compares only the arrays ``expect`` names)."""

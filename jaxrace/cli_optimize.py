@@ -32,15 +32,10 @@ def _open_run(args, kind: str, ident: dict):
     """The run's output folder, checked and locked before any work (``jaxrace.outputs``);
     on ``--resume`` the folder's run must be the same problem (``identity.json``)."""
     from jaxrace import checkpoint
-    from jaxrace.outputs import prepare_out_dir
 
-    run = prepare_out_dir(args.out, resume=args.resume, overwrite=args.overwrite, kind=kind)
-    try:
-        checkpoint.write_run_identity(run, ident, hint=" (use another --out, or --overwrite)")
-    except BaseException:
-        run.close("failed")
-        raise
-    return run
+    return checkpoint.open_run_dir(args.out, kind, ident, resume=args.resume,
+                                   overwrite=args.overwrite,
+                                   hint=" (use another --out, or --overwrite)")
 
 
 def _stopped(stop, args) -> int:

@@ -236,8 +236,10 @@ def executed_grip(states, valid, period, a_par_nominal, a_perp_nominal, combined
     r_perp = jnp.abs(a_perp) / a_perp_nominal
     rho = jnp.sqrt(r_par * r_par + r_perp * r_perp) if combined else jnp.maximum(r_par, r_perp)
     rho = jnp.where(inner, rho, 0.0)
-    shifted = [jnp.concatenate([jnp.zeros(s, rho.dtype), rho[:rho.shape[0] - s]]) for s in range(window)]
-    return jnp.max(jnp.stack(shifted), axis=0)
+    # trailing max: pad window - 1 zeros in front, then a sliding max of width window
+    padded = jnp.concatenate([jnp.zeros(window - 1, rho.dtype), rho])
+    return jax.lax.reduce_window(padded, jnp.array(0.0, rho.dtype), jax.lax.max, (window,), (1,),
+                                 "VALID")
 
 
 def grip_errors(grip, M_planned, safety, min_cut):

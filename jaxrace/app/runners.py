@@ -24,15 +24,8 @@ def open_run(folder: Path, kind: str, ident: dict, resume: bool):
     """The job's output folder, checked and locked (``outputs.prepare_out_dir``), with its
     ``identity.json``; on resume the folder's run must be the same problem (as the CLI)."""
     from jaxrace import checkpoint
-    from jaxrace.outputs import prepare_out_dir
 
-    run = prepare_out_dir(folder, resume=resume, overwrite=False, kind=kind)
-    try:
-        checkpoint.write_run_identity(run, ident, flag="resume")
-    except BaseException:
-        run.close("failed")
-        raise
-    return run
+    return checkpoint.open_run_dir(folder, kind, ident, resume=resume, flag="resume")
 
 
 _FIGURES = threading.Lock()

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxrace import cmaes, feedback, nurbs, sim, timing
-from jaxrace.constraint_map import ConstraintMap, scale_at
+from jaxrace.constraint_map import ConstraintMap
 from jaxrace.feedback import FeedbackParams
 from jaxrace.grid import Grid
 from jaxrace.optimize import polish_per_stage, polish_stages
@@ -191,7 +191,8 @@ def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: si
     blamed = feedback.blame(ref.a_par, jnp.asarray(lap.e_hat, dt), lap.i_min, lap.valid, fb,
                             max_region, crashed=lap.crashed, form=a.error_form,
                             utilisation=util if a.gate_by_utilisation else None,
-                            conservative=(_grip_errors(problem, cmap, ref, lap)
+                            conservative=(_grip_errors(problem, cmap, lap,
+                                                       a_par_max / cmap.a_par_nominal.astype(dt))
                                           if a.conservative == "grip" else None))
     extra = None
     g = problem.geometry
@@ -207,18 +208,17 @@ def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: si
     return Learned(cmap._replace(M=upd.M, V=upd.V), jnp.sum(upd.updated).astype(jnp.int32), failed)
 
 
-def _grip_errors(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference,
-                 lap: sim.LapResult):
-    """(J,) conservative errors from the grip the car executed (``adapt.conservative = "grip"``)."""
+def _grip_errors(problem: RacelineProblem, cmap: ConstraintMap, lap: sim.LapResult, m_ref):
+    """(J,) conservative errors from the grip the car executed (``adapt.conservative = "grip"``);
+    ``m_ref`` (K,): the map's scale factor at the reference samples."""
     a, s = problem.config.adapt, problem.config.sim
-    dt = ref.xy.dtype
+    dt = m_ref.dtype
     period = s.dt * s.substeps
     window = max(int(round(a.grip_window / period)), 1)
     grip = feedback.executed_grip(jnp.asarray(lap.states, dt), lap.valid, period,
                                   cmap.a_par_nominal.astype(dt), cmap.a_perp_nominal.astype(dt),
                                   problem.combined, window)
-    M_ref = scale_at(cmap, ref.xy)[lap.i_min]
-    return feedback.grip_errors(grip, M_ref, a.grip_safety, a.grip_min_cut)
+    return feedback.grip_errors(grip, m_ref[lap.i_min], a.grip_safety, a.grip_min_cut)
 
 
 def replan(problem: RacelineProblem, theta, cma_state: cmaes.CMAState, plan: ConstraintMap, key):
