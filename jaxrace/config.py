@@ -42,7 +42,7 @@ _NONNEGATIVE = {
                   "polish_steps"},
     "adapt": {"laps", "generations_per_lap", "polish_steps", "w_plus", "Q", "M_min",
               "relative_progress", "explore"},
-    "sim": {"q_pos", "q_head", "q_v", "r_da", "r_ddd", "r_a", "r_dd", "w_bound", "disturbance_gain", "disturbance_lateral", "disturbance_yaw", "v_switch",
+    "sim": {"q_pos", "q_head", "q_v", "r_da", "r_ddd", "r_a", "r_dd", "w_bound", "mpc_slip_mu", "disturbance_gain", "disturbance_lateral", "disturbance_yaw", "v_switch",
             "delay_steps", "noise_pos", "noise_heading", "noise_steer", "noise_speed"},
 }
 #: Plants the simulator offers (``[sim] plant``).

@@ -190,6 +190,10 @@ class SimConfig:
         Gauss-Newton (iLQR) iterations per control step.
       q_pos, q_head, q_v: MPC weights on position [1/m^2], heading [1/rad^2], speed [s^2/m^2];
       r_da, r_ddd: on input changes; r_a, r_dd: on the inputs; w_bound: on bound violations.
+      mpc_slip_mu: friction at which the MPC's model knows the dynamic plant's tyres: its KS
+        prediction then has their steady slip, ``1 / (mpc_slip_mu C_S g)`` rad per m/s^2 of
+        lateral acceleration per axle (``vehicle.ks_dynamics``), so only the grip it does not
+        know shows as tracking error; 0: plain KS (always for the kinematic plant).
       disturbance_gain: filter gain in [0, 1] of the MPC's disturbance estimate (offset-free
         MPC: the sideways drift and yaw-rate offset the kinematic model misses,
         ``mpc.update_disturbance``; 0: the nominal model alone); disturbance_lateral,
@@ -230,6 +234,7 @@ class SimConfig:
     r_a: float = 0.0
     r_dd: float = 1e-4
     w_bound: float = 1e3
+    mpc_slip_mu: float = 1.0
     disturbance_gain: float = 0.0
     disturbance_lateral: float = 1.0
     disturbance_yaw: float = 1.0

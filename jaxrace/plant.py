@@ -75,6 +75,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrace.config import SimConfig as _S, VehicleConfig as _V
+from jaxrace.delay_line import DelayLine, delay_init, delay_pending, delay_push  # noqa: F401 (re-exported)
 from jaxrace.grid import Grid, bilinear
 
 MODELS = ("st", "st_pacejka")
@@ -322,6 +323,38 @@ def from_kinematic(x5, p: PlantParams):
                       vr / jnp.cos(beta), th, vr * jnp.tan(delta) / lwb, beta])
 
 
+def steady_cornering(x7, kappa, mu, p: PlantParams, model: str, iterations: int = 8):
+    """The ST state (7,) x7 moved onto steady cornering at its speed on a path of curvature
+    ``kappa`` [1/m]: yaw rate ``v cos(beta) kappa`` (the rear axle's speed over the path radius),
+    and the steering and body slip that hold it (``psi_ddot = beta_dot = 0`` at zero input),
+    found by Newton's method from x7's own (kinematic) values; position and heading kept.
+
+    Why: a lap with a flying start begins in a corner the car is already driving; started on
+    the kinematic manifold (no tyre slip) the ST car spends its first half second settling
+    and that transient, not the grip, sets the lap's largest tracking error. Below ``v_kin``
+    (the kinematic branch) x7 is returned unchanged.
+    """
+    f = _rhs(model)
+    zero = jnp.zeros(2, x7.dtype)
+
+    def with_slip(z):
+        delta = jnp.clip(z[0], p.s_min, p.s_max)
+        r = x7[3] * jnp.cos(z[1]) * kappa
+        return x7.at[2].set(delta).at[5].set(r).at[6].set(z[1])
+
+    def residual(z):
+        return f(with_slip(z), zero, mu, p)[5:7] * jnp.array([p.I / p.m, 1.0], x7.dtype)
+
+    def newton(z, _):
+        step = jnp.linalg.solve(jax.jacfwd(residual)(z) + 1e-12 * jnp.eye(2, dtype=z.dtype),
+                                residual(z))
+        return z - step, None
+
+    z, _ = jax.lax.scan(newton, jnp.stack([x7[2], x7[6]]), None, length=iterations)
+    ok = jnp.all(jnp.isfinite(z)) & (jnp.abs(x7[3]) >= p.v_kin) & (jnp.abs(z[1]) < p.max_beta)
+    return jnp.where(ok, with_slip(z), x7)
+
+
 def observe(x7, p: PlantParams):
     """What the controller sees: ST state (7,) -> kinematic state (5,) [x_r, y_r, psi, delta, v_obs].
 
@@ -335,56 +368,6 @@ def observe(x7, p: PlantParams):
     x, y, delta, v, psi, beta = x7[0], x7[1], x7[2], x7[3], x7[4], x7[6]
     return jnp.stack([x - p.lr * jnp.cos(psi), y - p.lr * jnp.sin(psi), psi, delta,
                       v * jnp.cos(beta)])
-
-
-# ----------------------------------------------------------------------------- delay
-
-
-class DelayLine(NamedTuple):
-    """Input delay buffer (pytree; batch dims in front when vmapped).
-
-    Attributes:
-      buffer: (N, 2) the last N inputs pushed, oldest first (N static).
-      steps: () int32 delay in pushes, 0 <= steps <= N.
-    """
-
-    buffer: jnp.ndarray
-    steps: jnp.ndarray
-
-
-def delay_init(u0, steps, length: int | None = None) -> DelayLine:
-    """A delay line of ``steps`` pushes, pre-filled with u0 (2,).
-
-    ``length`` (static) is the buffer size; by default ``steps``, which must then be a
-    concrete number. With a fixed ``length``, ``steps`` may be traced (e.g.
-    ``p.delay_steps`` inside jit, no recompilation); it is rounded and clipped to
-    [0, length].
-    """
-    u0 = jnp.asarray(u0)
-    if length is None:
-        length = int(round(float(steps)))
-    length = max(int(length), 0)
-    steps = jnp.clip(jnp.round(jnp.asarray(steps)), 0, length).astype(jnp.int32)
-    return DelayLine(jnp.tile(u0[None], (length, 1)), steps)
-
-
-def delay_push(line: DelayLine, u):
-    """Push u (2,); returns (u_applied (2,), line): the input pushed ``steps`` pushes ago.
-
-    Before that many pushes the initial u0 comes out; steps = 0 returns u itself.
-    """
-    u = jnp.asarray(u, line.buffer.dtype)
-    hist = jnp.concatenate([line.buffer, u[None]], axis=0)        # (N + 1, 2), u last
-    n = line.buffer.shape[0]
-    applied = jax.lax.dynamic_index_in_dim(hist, n - line.steps, axis=0, keepdims=False)
-    return applied, line._replace(buffer=hist[1:])
-
-
-def delay_pending(line: DelayLine):
-    """The inputs already commanded that the plant has not applied yet, in the order it will:
-    ``(buffer (N, 2), pending (N,) bool)``; the last ``steps`` entries are pending."""
-    n = line.buffer.shape[0]
-    return line.buffer, jnp.arange(n) >= n - line.steps
 
 
 # ----------------------------------------------------------------------------- sensors

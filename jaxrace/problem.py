@@ -84,7 +84,18 @@ def vehicle_params(config: Config) -> VehicleParams:
     return VehicleParams(lf=v.wheelbase - s.lr, lr=s.lr, width=s.width, length=s.length,
                          delta_max=v.delta_max, delta_dot_max=s.delta_dot_max, a_max=s.a_max,
                          v_switch=s.v_switch if s.v_switch > 0 else math.inf,
-                         v_min=s.speed_min, v_max=s.speed_max, grip_knee=s.grip_knee)
+                         v_min=s.speed_min, v_max=s.speed_max, grip_knee=s.grip_knee,
+                         **mpc_slip(config))
+
+
+def mpc_slip(config: Config) -> dict:
+    """The tyres the MPC's model knows (``vehicle.ks_dynamics``): ``1 / (mpc_slip_mu C_S)`` per
+    axle, for a dynamic plant with ``sim.mpc_slip_mu > 0`` (the stiffness
+    identified at that friction); none for the kinematic plant, which does not slip."""
+    s = config.sim
+    if s.plant == "kinematic" or s.mpc_slip_mu <= 0:
+        return {"slip_front": 0.0, "slip_rear": 0.0}
+    return {"slip_front": 1.0 / (s.mpc_slip_mu * s.C_Sf), "slip_rear": 1.0 / (s.mpc_slip_mu * s.C_Sr)}
 
 
 def plant_params(config: Config) -> PlantParams:

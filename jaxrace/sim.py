@@ -268,8 +268,7 @@ def simulate(ref: Reference, friction: Grid, sdf: Grid, x0, vehicle: VehiclePara
     J = config.n_steps
     bufs = (jnp.zeros((J, 5), dtype), jnp.zeros((J, 2), dtype), jnp.zeros((J,), dtype),
             jnp.zeros((J,), jnp.int32), jnp.zeros((J,), bool))
-    xp0 = x0 if config.plant == "kinematic" else dyn.from_kinematic(x0, pp).astype(dtype)
-    lap0 = _lap_init(ref, xp0, x0[:2])
+    lap0 = _lap_init(ref, _plant_start(x0, ref, friction, config, pp), x0[:2])
     mpc0 = init_state(x0, ref, 0.0, vehicle, config.mpc)
     line0 = dyn.delay_init(mpc0.u_prev, pp.delay_steps, length=config.delay)
     carry = (jnp.asarray(0, jnp.int32), lap0, mpc0, line0, jnp.zeros(2, dtype), bufs)
@@ -300,6 +299,17 @@ def simulate(ref: Reference, friction: Grid, sdf: Grid, x0, vehicle: VehiclePara
 
     n_end, lap, _, _, u_last, bufs = jax.lax.while_loop(running, step, carry)
     return _frozen_tail(lap, n_end, u_last, bufs, ref, config, pp)
+
+
+def _plant_start(x0, ref: Reference, friction: Grid, config: SimSettings, pp):
+    """The plant's state at t = 0 from the kinematic x0 (5,): x0 itself for the kinematic
+    plant; a dynamic car on a flying start already corners in steady state (its tyre slip
+    at ``ref``'s first curvature and the friction there, ``plant.steady_cornering``)."""
+    if config.plant == "kinematic":
+        return x0
+    x7 = dyn.from_kinematic(x0, pp).astype(x0.dtype)
+    mu0 = dyn.friction_at(friction, x7[:2]).astype(x0.dtype)
+    return dyn.steady_cornering(x7, ref.curvature[0], mu0, pp, config.plant)
 
 
 def _predict_over_delay(x, line, vehicle: VehicleParams, period):

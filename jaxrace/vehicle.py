@@ -68,6 +68,9 @@ class VehicleParams(NamedTuple):
         positive limit falls as a_max v_switch / v [m/s] (inf: off, the default).
       v_min, v_max: speed limits [m/s].
       g: gravity [m/s^2]; grip_knee: demand ratio where tyre saturation starts.
+      slip_front, slip_rear: ``1 / (mu C_S)`` per axle [rad]: the steady tyre slip per g of
+        lateral acceleration the MPC's model assumes (``ks_dynamics``); 0 (default): the
+        plain KS model.
     """
 
     lf: float = _V.wheelbase - _S.lr
@@ -82,6 +85,8 @@ class VehicleParams(NamedTuple):
     v_max: float = _S.speed_max
     g: float = G
     grip_knee: float = _S.grip_knee
+    slip_front: float = 0.0
+    slip_rear: float = 0.0
 
     @property
     def wheelbase(self):
@@ -118,10 +123,25 @@ def grip_scale(a, a_lat, mu, p: VehicleParams):
 
 
 def ks_dynamics(x, u, p: VehicleParams):
-    """Nominal KS right-hand side, no limits and no grip (the MPC's model): (5,), (2,) -> (5,)."""
+    """Nominal KS right-hand side, no limits and no grip (the MPC's model): (5,), (2,) -> (5,).
+
+    With ``p.slip_front``/``p.slip_rear`` it is the KS model with the steady slip of linear
+    tyres: at lateral acceleration ``a_y`` the axles slip ``alpha = k a_y`` with
+    ``k = slip / g`` (the CommonRoad ST tyre law in steady cornering at zero longitudinal
+    acceleration). With ``delta = L kappa + alpha_f - alpha_r`` the path curvature is
+    ``tan(delta) / (L + (k_f - k_r) v^2)`` (``k_f - k_r``: the understeer gradient) and the
+    rear axle drifts outward at ``v alpha_r``. Still five states: the offset of a car's
+    steady cornering, not its slip dynamics. The load transfer (``h``) is left out on
+    purpose: with it the linearised model steers with the brake, and the MPC oscillates
+    bang-bang in the braking zones (kidney at 9 m/s).
+    """
     theta, delta, v = x[2], x[3], x[4]
-    return jnp.stack([v * jnp.cos(theta), v * jnp.sin(theta),
-                      v * jnp.tan(delta) / p.wheelbase, u[1], u[0]])
+    k_f, k_r = p.slip_front / p.g, p.slip_rear / p.g
+    kappa = jnp.tan(delta) / jnp.maximum(p.wheelbase + (k_f - k_r) * v * v, 0.5 * p.wheelbase)
+    drift = k_r * v * v * v * kappa            # v alpha_r, outward of the turn [m/s]
+    return jnp.stack([v * jnp.cos(theta) + drift * jnp.sin(theta),
+                      v * jnp.sin(theta) - drift * jnp.cos(theta),
+                      v * kappa, u[1], u[0]])
 
 
 def plant_dynamics(x, u, mu, p: VehicleParams):

@@ -13,8 +13,8 @@ from jaxrace.grid import Grid, node_coordinates
 from jaxrace.plant import (DelayLine, PlantParams, constrain_input, delay_init, delay_push, footprint_clearance,
                            footprint_points, from_cr_input, from_kinematic, magic_formula,
                            noisy_observation, observe, pacejka_dynamics, plant_step, spun,
-                           st_dynamics, to_cr_input)
-from jaxrace.vehicle import uniform_friction
+                           st_dynamics, steady_cornering, to_cr_input)
+from jaxrace.vehicle import VehicleParams, ks_dynamics, uniform_friction
 
 P = PlantParams()
 G = 9.81
@@ -193,6 +193,62 @@ def test_steady_state_yaw_rate_and_slip_match_linear_bicycle_formula():
     # the Magic-Formula tyres are softer away from zero slip: still less yaw rate
     xp, _ = _rollout("st_pacejka", 300, 0.01)(x0, jnp.array([0.0, 0.0]))
     assert float(xp[5]) < r_ss
+
+
+def _linear_bicycle_steady_state(v, r, p=P, mu=None):
+    """Steering and body slip of the linear bicycle in steady cornering at CoG speed v and yaw
+    rate r (a = 0): delta = L r / v + K v r, beta = r (lr / v - v / (mu C_Sr g))."""
+    mu = p.mu if mu is None else mu
+    K = (1.0 / p.C_Sf - 1.0 / p.C_Sr) / (mu * G)
+    return p.wheelbase * r / v + K * v * r, r * (p.lr / v - v / (mu * p.C_Sr * G))
+
+
+@pytest.mark.parametrize("model", ["st", "st_pacejka"])
+def test_steady_cornering_start_is_an_equilibrium_of_the_plant(model):
+    # a flying start on a 4 m circle at 5 m/s: started from the kinematic state the car settles
+    # (the first half second of a lap); from steady_cornering it holds yaw rate and slip
+    kappa, mu = 0.25, 0.9
+    x7 = from_kinematic(jnp.array([0.0, 0.0, 0.3, math.atan(P.wheelbase * kappa), 5.0]), P)
+    xs = steady_cornering(x7, kappa, mu, P, model)
+    rhs = st_dynamics if model == "st" else pacejka_dynamics
+    f = rhs(xs, jnp.zeros(2), mu, P)
+    assert abs(float(f[5])) < 1e-9 and abs(float(f[6])) < 1e-9
+    assert float(xs[5]) == pytest.approx(float(x7[3]) * math.cos(float(xs[6])) * kappa, rel=1e-12)
+    np.testing.assert_array_equal(np.asarray(xs)[[0, 1, 3, 4]], np.asarray(x7)[[0, 1, 3, 4]])
+    if model == "st":   # the linear bicycle's closed form (an independent reference)
+        delta, beta = _linear_bicycle_steady_state(float(xs[3]), float(xs[5]), mu=mu)
+        assert float(xs[2]) == pytest.approx(delta, rel=1e-9)
+        assert float(xs[6]) == pytest.approx(beta, rel=1e-9)
+    held, _ = _rollout(model, 100, 0.01, friction_mu=mu)(xs, jnp.zeros(2))
+    assert float(held[5]) == pytest.approx(float(xs[5]), rel=1e-6)
+    assert float(steady_cornering(x7.at[3].set(0.2), kappa, mu, P, model)[6]) == float(x7[6])
+
+
+def test_slip_aware_ks_model_predicts_the_st_rear_axle_in_steady_cornering():
+    # the MPC's KS model with the ST tyres' steady slip (vehicle.ks_dynamics, slip = 1/(mu C_S))
+    # against the ST plant settled on a circle: the rear axle's yaw rate and its outward drift
+    # (the plain KS model predicts no drift and 8-40 % more yaw rate)
+    model = VehicleParams(lf=P.lf, lr=P.lr, slip_front=1.0 / (P.mu * P.C_Sf),
+                          slip_rear=1.0 / (P.mu * P.C_Sr))
+    for v_rear, delta in [(3.0, 0.1), (5.0, 0.1), (7.0, 0.05)]:
+        x7 = from_kinematic(jnp.array([0.0, 0.0, 0.0, delta, v_rear]), P)
+        xs, _ = _rollout("st", 400, 0.01)(x7, jnp.zeros(2))          # settled at fixed delta
+        r, beta, v = float(xs[5]), float(xs[6]), float(xs[3])
+        drift_st = -(v * math.sin(beta) - P.lr * r)                    # rear axle, outward [m/s]
+        x5 = observe(xs, P)
+        f = ks_dynamics(x5, jnp.zeros(2), model)
+        th = float(x5[2])
+        drift_ks = float(f[0]) * math.sin(th) - float(f[1]) * math.cos(th)
+        assert float(f[2]) == pytest.approx(r, rel=5e-3)
+        assert drift_ks == pytest.approx(drift_st, rel=3e-2)
+        plain = ks_dynamics(x5, jnp.zeros(2), VehicleParams(lf=P.lf, lr=P.lr))
+        assert abs(float(plain[2]) - r) > 10 * abs(float(f[2]) - r)
+    # without slip the model is CommonRoad's KS (tests/test_vehicle.py) exactly
+    x5 = jnp.array([1.0, 2.0, 0.3, 0.2, 6.0])
+    np.testing.assert_array_equal(np.asarray(ks_dynamics(x5, jnp.ones(2), VehicleParams())),
+                                  np.asarray(jnp.stack([6.0 * jnp.cos(0.3), 6.0 * jnp.sin(0.3),
+                                                        6.0 * jnp.tan(0.2) / VehicleParams().wheelbase,
+                                                        1.0, 1.0])))
 
 
 def test_low_speed_circle_has_the_kinematic_radius():

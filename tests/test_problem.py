@@ -38,6 +38,16 @@ def test_sim_keys_reach_the_car():
     assert P.sim_settings(c, 300).n_steps == 300
 
 
+def test_the_mpc_knows_the_dynamic_plants_tyres_but_not_the_grip():
+    # sim.mpc_slip_mu: the MPC's KS model gets the steady slip 1 / (mu C_S) of the ST tyres
+    st = P.vehicle_params(load(None, {"sim": {"plant": "st", "mpc_slip_mu": 0.8}}))
+    assert math.isclose(st.slip_front, 1.0 / (0.8 * 4.718), rel_tol=1e-12)
+    assert math.isclose(st.slip_rear, 1.0 / (0.8 * 5.4562), rel_tol=1e-12)
+    for sim in ({"plant": "kinematic", "mpc_slip_mu": 0.8}, {"plant": "st", "mpc_slip_mu": 0.0}):
+        car = P.vehicle_params(load(None, {"sim": sim}))
+        assert car.slip_front == 0.0 and car.slip_rear == 0.0, sim
+
+
 def test_problem_is_a_pytree_with_a_static_layout():
     import jax
 
