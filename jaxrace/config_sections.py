@@ -176,12 +176,11 @@ class SimConfig:
     ``delta_max`` (one car); everything else about it is here.
 
     Attributes:
-      plant: "kinematic" (default: the MPC's own model with a friction circle),
-        "st_pacejka" (dynamic single-track with Magic-Formula tyres that saturate at
-        mu Fz, so the car slides before it crashes) or "st" (CommonRoad's and
-        f1tenth_gym's linear tyres, which never saturate); ``jaxrace.plant``. The
-        dynamic plants are not the default yet: the kinematic MPC tracks them with
-        0.1-0.25 m errors on the demo track and the static raceline crashes (issue note).
+      plant: "st" (default: CommonRoad's and f1tenth_gym's dynamic single-track car with
+        linear tyres, f1tenth_gym's parameters), "st_pacejka" (the same with Magic-Formula
+        tyres that saturate at mu Fz) or "kinematic" (the MPC's own model with a friction
+        circle: it tracks to a millimetre and errs only when it leaves the circle);
+        ``jaxrace.plant``. The planner and the MPC stay kinematic (``mpc_slip_mu``).
       dt: plant integration step [s] (RK4); substeps: plant steps per controller step
         (controller period ``dt * substeps``, default 20 Hz).
       lap_budget: the simulator runs at most ``lap_budget`` times the static raceline's
@@ -190,6 +189,8 @@ class SimConfig:
         Gauss-Newton (iLQR) iterations per control step.
       q_pos, q_head, q_v: MPC weights on position [1/m^2], heading [1/rad^2], speed [s^2/m^2];
       r_da, r_ddd: on input changes; r_a, r_dd: on the inputs; w_bound: on bound violations.
+        r_dd = 1e-2 (1e-4 before the ST plant): with less the MPC excites the ST car's
+        fast yaw mode (kidney at mu 1.1: a crash in the 9 m/s braking zone at 2.6 cm mean error).
       mpc_slip_mu: friction at which the MPC's model knows the dynamic plant's tyres: its KS
         prediction then has their steady slip, ``1 / (mpc_slip_mu C_S g)`` rad per m/s^2 of
         lateral acceleration per axle (``vehicle.ks_dynamics``), so only the grip it does not
@@ -219,7 +220,7 @@ class SimConfig:
         car: about 0.02 m, 1 deg = 0.01745 rad, 0, 0.05 m/s).
     """
 
-    plant: str = "kinematic"
+    plant: str = "st"
     dt: float = 0.01
     substeps: int = 5
     lap_budget: float = 3.0
@@ -232,7 +233,7 @@ class SimConfig:
     r_da: float = 1e-3
     r_ddd: float = 1e-3
     r_a: float = 0.0
-    r_dd: float = 1e-4
+    r_dd: float = 1e-2
     w_bound: float = 1e3
     mpc_slip_mu: float = 1.0
     disturbance_gain: float = 0.0

@@ -106,7 +106,9 @@ def test_wheelbase_changes_the_simulated_car(setup):
     fr = friction(track, 1.0)
     paths, steering = [], []
     for wb in (0.3302, 0.40):
-        cfg = dataclasses.replace(config, vehicle=dataclasses.replace(config.vehicle, wheelbase=wb))
+        # the kinematic plant: steering = atan(L kappa) (the ST car adds its understeer K a_y)
+        cfg = dataclasses.replace(config, vehicle=dataclasses.replace(config.vehicle, wheelbase=wb),
+                                  sim=dataclasses.replace(config.sim, plant="kinematic"))
         p = dataclasses.replace(problem, config=cfg)
         ref = loop.reference_of(p, state.theta, p.cmap)
         lap = jax.jit(loop.drive)(p, ref, fr)

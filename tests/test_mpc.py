@@ -13,7 +13,9 @@ from jaxrace.track import DEFAULT_TRACK, Track
 from jaxrace.vehicle import VehicleParams, ks_step
 
 VP = VehicleParams()
-W = M.MPCWeights()
+# the solver tests' weights: r_dd as it was when they were set up (1e-4; the default is now
+# 1e-2 for the ST car), so their scenarios still push the inputs onto their bounds
+W = M.MPCWeights(r_dd=1e-4)
 CFG = M.MPCConfig()
 # one compiled solver for every iteration budget (a traced count)
 _solve = jax.jit(lambda x, U, up, rh, n: M.solve(x, U, up, rh, W, VP, CFG, iters=n))
@@ -121,7 +123,7 @@ def perturbed_state(ref, t, dx=(0.1, -0.05, 0.05, 0.02, -0.3)):
 
 @pytest.fixture(scope="module")
 def ipopt():
-    return CasadiMPC(tol=1e-10)
+    return CasadiMPC(weights=W, tol=1e-10)
 
 
 def test_converged_jax_mpc_equals_ipopt_and_sqp(track_ref, ipopt):
@@ -142,7 +144,7 @@ def test_converged_jax_mpc_equals_ipopt_and_sqp(track_ref, ipopt):
                                atol=1e-8)
     assert float(M.ocp_cost(x, jnp.asarray(Uc), U0[0], ref_h, W, VP, CFG.dt)) == pytest.approx(
         Jc, rel=1e-8)
-    sqp = CasadiMPC(method="sqp", tol=1e-10)
+    sqp = CasadiMPC(method="sqp", weights=W, tol=1e-10)
     Us, _, Js, ok = sqp.solve(np.asarray(x), ref_h, np.asarray(U0[0]), U_init=np.asarray(U0))
     assert ok and Js == pytest.approx(Jc, rel=1e-7)
     np.testing.assert_allclose(Us[0], Uc[0], atol=1e-5)

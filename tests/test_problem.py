@@ -18,7 +18,8 @@ def test_derived_parameters_equal_the_config_defaults():
     assert P.mpc_config(c) == MPCConfig()
     assert P.mpc_weights(c) == MPCWeights()
     car = P.vehicle_params(c)
-    ref = VehicleParams()
+    # the default plant is the ST car, whose tyres the MPC's model knows at mu = 1
+    ref = VehicleParams(slip_front=1.0 / c.sim.C_Sf, slip_rear=1.0 / c.sim.C_Sr)
     for k in ref._fields:
         assert math.isclose(getattr(car, k), getattr(ref, k), rel_tol=1e-12), k
     assert math.isclose(car.wheelbase, c.vehicle.wheelbase, rel_tol=1e-12)
