@@ -215,8 +215,9 @@ class SimConfig:
       delay_steps: controller steps between a command and the plant applying it (a real
         car and f1tenth_gym: 1 at 20 Hz; 0 by default because the 20 Hz MPC, one step late,
         loses the ST car braking from 9-10 m/s past its critical speed: kidney at high grip
-        gains nothing then, benchmarks/README.md). delay_compensation: the MPC plans from the seen state predicted over
-        the inputs still in the delay line (``jaxrace.sim.SimSettings.compensate``).
+        gains nothing then, benchmarks/README.md). delay_compensation: the MPC plans from
+        the seen state predicted over the inputs still in the delay line
+        (``jaxrace.sim.SimSettings.compensate``).
       noise_pos [m], noise_heading [rad], noise_steer [rad], noise_speed [m/s]: standard
         deviations of the Gaussian noise on what the controller sees (0: exact; a real
         car: about 0.02 m, 1 deg = 0.01745 rad, 0, 0.05 m/s; at those levels the MPC, which
