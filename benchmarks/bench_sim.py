@@ -32,9 +32,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrace import mpc as M
+from jaxrace.config import load as load_config
 from jaxrace.grid import Grid
 from jaxrace.mpc_casadi import CasadiMPC
 from jaxrace.plant import PlantParams
+from jaxrace.problem import vehicle_params
 from jaxrace.reference import reference_from_path
 from jaxrace.scenarios import friction_field, parse_scenario
 from jaxrace.sim import SimSettings, simulate_batch, simulate_host, start_state
@@ -86,12 +88,15 @@ def bench_batches(ref, sdf, fr, batches, repeats, gn_iters=2, plant="kinematic")
     """Laps/s of ``simulate_batch`` per batch size; ``plant``: "kinematic" or a dynamic ST plant
     (f1tenth_gym's PlantParams; its 1-step input delay on, observation noise off)."""
     dynamic = plant != "kinematic"
+    # the MPC as ``[sim]`` configures it for this plant (for the ST plants: the tyres' steady slip)
+    car = vehicle_params(load_config(None, {"sim": {"plant": plant}}))
     cfg = SimSettings(n_steps=int(LAP_S / 0.05), mpc=M.MPCConfig(gn_iters=gn_iters), plant=plant,
                       delay=1 if dynamic else 0)
     rows = []
     for b in batches:
         refs, frs, x0s = batch_inputs(ref, fr, b)
-        fn = lambda r, f, x: simulate_batch(r, f, sdf, x, config=cfg, plant_params=PlantParams())  # noqa: E731
+        fn = lambda r, f, x: simulate_batch(r, f, sdf, x, vehicle=car, config=cfg,  # noqa: E731
+                                            plant_params=PlantParams())
         first, wall, cpu = timed(fn, refs, frs, x0s, repeats=repeats)
         out = fn(refs, frs, x0s)
         steps = int(np.max(np.sum(np.asarray(out.valid), axis=1)))
