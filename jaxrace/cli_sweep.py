@@ -29,7 +29,8 @@ def _sweep_spec(args):
     return sweep.build_spec(data, tracks=args.tracks or None, scenarios=scenarios,
                             seeds=args.seeds, laps=args.laps, config_path=args.config,
                             set_items=items, grid_items=args.grid, n_control=args.n_control,
-                            oracle=False if args.no_oracle else None)
+                            oracle=False if args.no_oracle else None,
+                            oracle_margin=args.oracle_margin)
 
 
 def cmd_sweep(args) -> int:
@@ -89,6 +90,9 @@ def add_sweep_commands(sub) -> None:
     _add_config_args(p)
     p.add_argument("--no-oracle", action="store_true",
                    help="skip the minimum-time OCP per (track, scenario) and the gaps to it")
+    p.add_argument("--oracle-margin", choices=("planner", "plant"), default=None,
+                   help="the OCP's wall margin: the planner's vehicle.margin (default) or the "
+                        "plant's half width, where the car crashes (a strict lower bound)")
     p.add_argument("--executor", choices=("local", "ray"), default="local",
                    help="local (default) or ray: one Ray task per track")
     p.add_argument("--ray-address", default=None, metavar="ADDR",

@@ -290,7 +290,7 @@ def test_friction_fields_share_the_finest_grid_and_keep_their_values():
 def test_sweep_file_flags_and_round_trip(tmp_path):
     f = tmp_path / "s.toml"
     f.write_text('tracks = ["oval"]\nscenarios = ["high", "low"]\nseeds = 2\nlaps = 3\n'
-                 'oracle = false\n[set]\n"optimizer.generations" = 7\nadapt.R = 0.1\n'
+                 'oracle = false\noracle_margin = "plant"\n[set]\n"optimizer.generations" = 7\nadapt.R = 0.1\n'
                  '[grid]\n"adapt.e_th" = [0.08, 0.12]\n')
     spec = build_spec(read_sweep_file(f), set_items=["adapt.w_plus=0.5"],
                       grid_items=["adapt.w_minus=-2,-4"])
@@ -298,6 +298,7 @@ def test_sweep_file_flags_and_round_trip(tmp_path):
     assert spec.grid == (("adapt.e_th", (0.08, 0.12)), ("adapt.w_minus", (-2, -4)))
     assert [s.label for s in settings(spec)][:2] == ["e_th=0.08_w_minus=-2", "e_th=0.08_w_minus=-4"]
     assert spec.n_laps == 3 and spec.seeds == 2 and not spec.oracle
+    assert spec.oracle_margin == "plant"
     (tmp_path / "config.toml").write_text(config_mod.dumps(spec.config))
     (tmp_path / "sweep.toml").write_text(dumps_sweep(spec))
     assert build_spec(read_sweep_file(tmp_path / "sweep.toml")) == spec
@@ -316,10 +317,10 @@ def test_cli_sweep_flags_and_errors(spec, tmp_path, capsys):
     args = cli.build_parser().parse_args(
         ["sweep", "oval", "kidney", "--scenarios", "high,two_patches", "--seeds", "3", "--laps", "4",
          "--grid", "adapt.e_th=0.08,0.1", "--set", "optimizer.n_samples=300", "--generations", "20",
-         "--no-oracle", "--out", str(tmp_path / "o")])
+         "--no-oracle", "--oracle-margin", "plant", "--out", str(tmp_path / "o")])
     spec = cli._sweep_spec(args)
     assert spec.tracks == ("oval", "kidney") and spec.scenarios == ("high", "two_patches")
-    assert (spec.seeds, spec.n_laps, spec.oracle) == (3, 4, False)
+    assert (spec.seeds, spec.n_laps, spec.oracle, spec.oracle_margin) == (3, 4, False, "plant")
     assert spec.config.optimizer.generations == 20 and spec.config.optimizer.n_samples == 300
     assert spec.grid == (("adapt.e_th", (0.08, 0.1)),)
     # --resume without tracks or a sweep file: the folder's sweep.toml
@@ -340,3 +341,25 @@ def test_settled_lap_and_gap():
     assert report.settled_lap([7.0, 7.2, math.inf]) is None
     assert report.gap_pct(5.5, 5.0) == pytest.approx(10.0)
     assert math.isinf(report.gap_pct(math.inf, 5.0)) and math.isnan(report.gap_pct(5.0, None))
+
+
+def test_plant_margin_oracle_is_the_ocp_with_half_the_cars_width():
+    """``oracle_margin = "plant"``: the minimum-time OCP with the walls less half the car's
+    width (where the simulated car crashes), i.e. ``baselines.mintime`` at margin 0.155 m, and
+    faster than the planner's 0.3 m corridor."""
+    from jaxrace.baselines.mintime import mintime
+    from jaxrace.baselines.speed_profile import Limits
+    from jaxrace.sweep.oracle import G, margin_of, solve
+
+    track = Track.builtin("oval")
+    config = load(None, SMALL)
+    fr = scenarios.friction_field(scenarios.parse_scenario({"mu": 0.9}), track)
+    assert margin_of(config, "plant") == pytest.approx(0.5 * config.sim.width)
+    strict = solve(track, fr, config, step=0.4, margin="plant")
+    limits = Limits(v_max=config.vehicle.v_max, a_par_max=G, a_perp_max=G, friction="ellipse")
+    direct = mintime(track, limits, 0.5 * config.sim.width, step=0.4, scale=0.9,
+                     kappa_max=config.vehicle.kappa_max)
+    assert strict["lap_time_s"] == pytest.approx(float(direct.lap_time), rel=1e-6)
+    assert strict["lap_time_s"] < solve(track, fr, config, step=0.4)["lap_time_s"]
+    with pytest.raises(SweepError, match="oracle_margin"):
+        SweepSpec(oracle_margin="tight").validate()

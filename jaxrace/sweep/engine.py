@@ -361,8 +361,8 @@ def ray_track_task(plan: TrackPlan, laps: int, resume: dict | None, options: dic
     yield from track_events(plan, laps, resume, options)
 
 
-def oracle_task(track, friction, config, step: float, walls: str) -> dict:
+def oracle_task(track, friction, config, step: float, walls: str, margin: str = "planner") -> dict:
     """``oracle.solve`` as a Ray task body."""
     from jaxrace.sweep.oracle import solve
 
-    return solve(track, friction, config, step, walls)
+    return solve(track, friction, config, step, walls, margin)

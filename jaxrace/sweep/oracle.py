@@ -2,7 +2,7 @@
 
 ``baselines.mintime`` with ``Limits(v_max, a_par_max=g, a_perp_max=g, friction="ellipse")``
 and ``scale`` = the friction field: a point mass on a friction circle of radius ``mu(x) g``
-at its position, the walls less the planner's margin and its steering limit
+at its position, the walls less the planner's margin (or the plant's, ``oracle_margin``) and its steering limit
 (``kappa_max``). That is the physical limit the closed loop learns toward (the planner
 starts from the nominal 5 / 7 m/s^2 box or ellipse and the map M scales it towards
 ``mu g``); the car's own limits (tyre saturation knee, drive limit) make the gap of even a
@@ -36,21 +36,36 @@ G = 9.81
 GRID_MAX_ITER = 400
 
 
-def identity(track, friction, config, step: float, walls: str) -> dict:
+#: ``oracle_margin``: the planner's wall margin (``vehicle.margin``, the corridor the raceline
+#: has), or the plant's: half the car's width (``sim.width / 2``), the closest the centre can
+#: come to a wall without a crash, so that the OCP is a lower bound of any lap the car drives.
+ORACLE_MARGINS = ("planner", "plant")
+
+
+def margin_of(config, which: str = "planner") -> float:
+    """The oracle's wall margin [m] for ``which`` in ``ORACLE_MARGINS``."""
+    if which not in ORACLE_MARGINS:
+        raise ValueError(f"oracle margin must be one of {ORACLE_MARGINS}, got {which!r}")
+    return float(config.vehicle.margin if which == "planner" else 0.5 * config.sim.width)
+
+
+def identity(track, friction, config, step: float, walls: str, margin: str = "planner") -> dict:
     """What an oracle depends on (the cache key)."""
     from jaxrace import checkpoint
 
     v = config.vehicle
     return {"track_fingerprint": checkpoint.track_fingerprint(track),
             "friction_fingerprint": checkpoint.grid_fingerprint(friction),
-            "v_max": float(v.v_max), "g": G, "margin": float(v.margin),
+            "v_max": float(v.v_max), "g": G, "margin": margin_of(config, margin),
             "kappa_max": float(v.kappa_max), "step": float(step), "walls": str(walls),
             "grid_max_iter": GRID_MAX_ITER}
 
 
-def solve(track, friction, config, step: float = 0.2, walls: str = "widths") -> dict:
+def solve(track, friction, config, step: float = 0.2, walls: str = "widths",
+          margin: str = "planner") -> dict:
     """Minimum lap time of the scenario: ``{"lap_time_s", "method", "status", "iterations",
-    "solve_time_s", "error"}`` (``lap_time_s`` None and ``error`` set if IPOPT fails)."""
+    "solve_time_s", "error"}`` (``lap_time_s`` None and ``error`` set if IPOPT fails);
+    ``margin``: "planner" or "plant" (``ORACLE_MARGINS``)."""
     from jaxrace.baselines.mintime import mintime
     from jaxrace.baselines.speed_profile import Limits
     from jaxrace.grid import Grid
@@ -65,7 +80,7 @@ def solve(track, friction, config, step: float = 0.2, walls: str = "widths") -> 
     errors = []
     for method, scale, extra in attempts:
         try:
-            res = mintime(track, limits, v.margin, step=step, scale=scale, walls=walls,
+            res = mintime(track, limits, margin_of(config, margin), step=step, scale=scale, walls=walls,
                           kappa_max=v.kappa_max, **extra)
         except (RuntimeError, ValueError) as exc:
             errors.append(f"{method}: {exc}")

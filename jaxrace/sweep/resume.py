@@ -73,7 +73,8 @@ class ResumeMixin:
         except (OSError, ValueError):
             return False
         want = oracle_identity(plan.track, plan.frictions[scenario], plan.configs[0],
-                               self.spec.oracle_step, self.spec.oracle_walls)
+                               self.spec.oracle_step, self.spec.oracle_walls,
+                               self.spec.oracle_margin)
         if checkpoint.identity_differences(data.get("identity", {}), want):
             return False
         self.oracles[(plan.name, scenario)] = data.get("lap_time_s")
@@ -87,7 +88,7 @@ class ResumeMixin:
             return []
         plan = self.plans[t]
         return [(s, (plan.track, plan.frictions[s], plan.configs[0], self.spec.oracle_step,
-                     self.spec.oracle_walls))
+                     self.spec.oracle_walls, self.spec.oracle_margin))
                 for s in plan.frictions if (plan.name, s) not in self.oracles]
 
     def oracle_done(self, t: int, scenario: str, result: dict) -> None:
@@ -97,5 +98,6 @@ class ResumeMixin:
             self.failures.append(f"oracle {plan.name}/{scenario}: {result.get('error')}")
             return  # a failed solve is not cached: a resumed sweep tries again
         ident = oracle_identity(plan.track, plan.frictions[scenario], plan.configs[0],
-                                self.spec.oracle_step, self.spec.oracle_walls)
+                                self.spec.oracle_step, self.spec.oracle_walls,
+                               self.spec.oracle_margin)
         self.run.write_json(f"oracle/{plan.name}/{scenario}.json", {**result, "identity": ident})

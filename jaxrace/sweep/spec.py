@@ -12,6 +12,7 @@ A sweep file (``jaxrace sweep --sweep FILE``; every key optional, CLI flags over
     oracle = true               # minimum-time OCP per (track, scenario)
     oracle_step = 0.2           # its node spacing [m]
     oracle_walls = "widths"     # or "sdf"
+    oracle_margin = "planner"   # or "plant": half the car's width (a strict lower bound)
 
     [set]                       # overrides of every cell, as --set
     "optimizer.generations" = 100
@@ -34,11 +35,12 @@ from typing import Any, NamedTuple
 from jaxrace.checkpoint import flatten
 from jaxrace import config as config_mod
 from jaxrace.config import Config, ConfigError
+from jaxrace.sweep.oracle import ORACLE_MARGINS
 
 DEFAULT_SETTING = "default"
 ORACLE_WALLS = ("widths", "sdf")
 _FILE_KEYS = {"tracks", "scenarios", "seeds", "laps", "config", "n_control", "oracle",
-              "oracle_step", "oracle_walls", "set", "grid"}
+              "oracle_step", "oracle_walls", "oracle_margin", "set", "grid"}
 
 
 class SweepError(ConfigError):
@@ -86,7 +88,9 @@ class SweepSpec:
       grid: ``(("section.key", (v1, v2, ...)), ...)``: the settings are the product of the axes.
       n_control_auto: ``problem.with_resolution`` per track (``--n-control auto``).
       oracle: solve the minimum-time OCP per (track, scenario); oracle_step: its node
-        spacing [m]; oracle_walls: "widths" or "sdf" (``baselines.mintime``).
+        spacing [m]; oracle_walls: "widths" or "sdf" (``baselines.mintime``);
+        oracle_margin: "planner" (``vehicle.margin``) or "plant" (``sim.width / 2``: the OCP is
+        then a lower bound of the simulated car on a friction-limited plant).
     """
 
     tracks: tuple = ("kidney",)
@@ -99,6 +103,7 @@ class SweepSpec:
     oracle: bool = True
     oracle_step: float = 0.2
     oracle_walls: str = "widths"
+    oracle_margin: str = "planner"
 
     @property
     def n_laps(self) -> int:
@@ -115,6 +120,9 @@ class SweepSpec:
                 raise SweepError(f"{source}: {name} must be a positive integer, got {value!r}")
         if self.oracle_walls not in ORACLE_WALLS:
             raise SweepError(f"{source}: oracle_walls must be one of {ORACLE_WALLS}, got {self.oracle_walls!r}")
+        if self.oracle_margin not in ORACLE_MARGINS:
+            raise SweepError(f"{source}: oracle_margin must be one of {ORACLE_MARGINS}, "
+                             f"got {self.oracle_margin!r}")
         if not (isinstance(self.oracle_step, (int, float)) and self.oracle_step > 0):
             raise SweepError(f"{source}: oracle_step must be > 0 [m], got {self.oracle_step!r}")
         labels = [scenario_label(s) for s in self.scenarios]
@@ -246,7 +254,7 @@ def read_sweep_file(path) -> dict:
 
 def build_spec(file_data: dict | None = None, *, tracks=None, scenarios=None, seeds=None,
                laps=None, config_path=None, set_items=(), grid_items=(), n_control=None,
-               oracle=None, source: str = "sweep") -> SweepSpec:
+               oracle=None, oracle_margin=None, source: str = "sweep") -> SweepSpec:
     """SweepSpec from a sweep file's table (``read_sweep_file``) and CLI-style overrides
     (``set_items``: ``["SECTION.KEY=VALUE"]`` after the file's [set]; ``grid_items``:
     ``["SECTION.KEY=V1,V2"]`` replacing the file's axis of that key)."""
@@ -284,7 +292,8 @@ def build_spec(file_data: dict | None = None, *, tracks=None, scenarios=None, se
         config=config, grid=tuple(grid.items()), n_control_auto=auto,
         oracle=bool(data.get("oracle", True) if oracle is None else oracle),
         oracle_step=float(data.get("oracle_step", 0.2)),
-        oracle_walls=str(data.get("oracle_walls", "widths")))
+        oracle_walls=str(data.get("oracle_walls", "widths")),
+        oracle_margin=str(oracle_margin or data.get("oracle_margin", "planner")))
     return spec.validate(source)
 
 
@@ -325,7 +334,8 @@ def dumps_sweep(spec: SweepSpec, config_file: str = "config.toml") -> str:
              f"scenarios = {_toml([_absolute_if_file(s) for s in spec.scenarios])}",
              f"seeds = {spec.seeds}", f"laps = {spec.n_laps}", f"config = {_toml(config_file)}",
              f"oracle = {_toml(spec.oracle)}", f"oracle_step = {_toml(float(spec.oracle_step))}",
-             f"oracle_walls = {_toml(spec.oracle_walls)}"]
+             f"oracle_walls = {_toml(spec.oracle_walls)}",
+             f"oracle_margin = {_toml(spec.oracle_margin)}"]
     if spec.n_control_auto:
         lines.append('n_control = "auto"')
     lines.append("\n[grid]")
