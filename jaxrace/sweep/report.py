@@ -134,9 +134,11 @@ def _spread(values, digits: int = 3) -> str:
     return f"{_fmt(mean, digits)} ({_fmt(min(finite), digits)}-{_fmt(max(finite), digits)})"
 
 
-def summary_markdown(rows: Sequence[dict], title: str = "jaxrace sweep") -> str:
+def summary_markdown(rows: Sequence[dict], title: str = "jaxrace sweep",
+                     oracle_walls: str = "the planner's margin") -> str:
     """A short Markdown table: one line per (track, scenario, setting), mean over the seeds
-    (min-max in brackets where there are several)."""
+    (min-max in brackets where there are several); ``oracle_walls`` says in the footnote
+    which corridor the oracle had."""
     groups: dict = {}
     for r in rows:
         groups.setdefault((r["track"], r["scenario"], r["setting"]), []).append(r)
@@ -155,8 +157,8 @@ def summary_markdown(rows: Sequence[dict], title: str = "jaxrace sweep") -> str:
             (str(max(settled)) if settled else "-")]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "gain: static planned lap -> best executed lap; gap: best lap to the minimum-time "
-              "OCP on the true friction; settled: first lap within 1 % of the last for good "
-              "(the worst seed)."]
+              f"OCP on the true friction (walls less {oracle_walls}); settled: first lap within 1 % "
+              "of the last for good (the worst seed)."]
     return "\n".join(lines) + "\n"
 
 
