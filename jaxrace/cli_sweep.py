@@ -90,6 +90,8 @@ def add_sweep_commands(sub) -> None:
     _add_config_args(p)
     p.add_argument("--no-oracle", action="store_true",
                    help="skip the minimum-time OCP per (track, scenario) and the gaps to it")
+    # sweep.oracle.ORACLE_MARGINS, written out: importing the sweep package here would load jax
+    # for every `jaxrace --help` (tests/test_sweep.py checks that the two agree)
     p.add_argument("--oracle-margin", choices=("planner", "plant"), default=None,
                    help="the OCP's wall margin: the planner's vehicle.margin (default) or the "
                         "plant's half width, where the car crashes (a strict lower bound)")

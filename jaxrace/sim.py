@@ -25,8 +25,8 @@ through ``ref.xy``) and the closest reference sample ``i_min``.
 * Plants (``SimSettings.plant``): "kinematic" (the MPC's own model with a friction
   circle, ``jaxrace.vehicle``; this function's default) or the dynamic single-track "st"
   (``[sim] plant``'s default) / "st_pacejka" (``jaxrace.plant``), which start a lap in
-  steady cornering (``plant.steady_cornering``). The controller sees the plant's kinematic state (``plant.observe``)
-  plus seeded Gaussian noise (``SimSettings.noise``), and its input reaches the plant
+  steady cornering (``plant.steady_cornering``). The controller sees the plant's
+  kinematic state (``plant.observe``) plus seeded Gaussian noise (``SimSettings.noise``), and its input reaches the plant
   ``delay`` controller steps late; the tracking error is measured at the true rear axle.
   With a delay the MPC plans from the seen state predicted over the inputs still in the
   delay line (``SimSettings.compensate``, on by default).

@@ -9,6 +9,9 @@ model (rear-axle reference point)::
     x' = v cos(theta)      y' = v sin(theta)      theta' = v tan(delta) / L
     delta' = delta_dot     v' = a
 
+(``ks_dynamics`` adds a dynamic car's steady tyre slip when ``VehicleParams.slip_*`` are set:
+the MPC's model for the ST plants.)
+
 **Actuator limits** (F1TENTH, NOTES.md section 3), applied exactly as CommonRoad's
 ``steering_constraints`` / ``acceleration_constraints`` (so the plant *is* KS
 when the grip suffices)::
@@ -137,6 +140,7 @@ def ks_dynamics(x, u, p: VehicleParams):
     """
     theta, delta, v = x[2], x[3], x[4]
     k_f, k_r = p.slip_front / p.g, p.slip_rear / p.g
+    # floor at L / 2: an oversteering car (k_f < k_r) has no steady state past its critical speed
     kappa = jnp.tan(delta) / jnp.maximum(p.wheelbase + (k_f - k_r) * v * v, 0.5 * p.wheelbase)
     drift = k_r * v * v * v * kappa            # v alpha_r, outward of the turn [m/s]
     return jnp.stack([v * jnp.cos(theta) + drift * jnp.sin(theta),

@@ -321,6 +321,10 @@ def test_cli_sweep_flags_and_errors(spec, tmp_path, capsys):
     spec = cli._sweep_spec(args)
     assert spec.tracks == ("oval", "kidney") and spec.scenarios == ("high", "two_patches")
     assert (spec.seeds, spec.n_laps, spec.oracle, spec.oracle_margin) == (3, 4, False, "plant")
+    from jaxrace.sweep.oracle import ORACLE_MARGINS
+    sweep_parser = cli.build_parser()._subparsers._group_actions[0].choices["sweep"]
+    margin = next(a for a in sweep_parser._actions if a.dest == "oracle_margin")
+    assert tuple(margin.choices) == ORACLE_MARGINS
     assert spec.config.optimizer.generations == 20 and spec.config.optimizer.n_samples == 300
     assert spec.grid == (("adapt.e_th", (0.08, 0.1)),)
     # --resume without tracks or a sweep file: the folder's sweep.toml

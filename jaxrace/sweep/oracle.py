@@ -2,8 +2,8 @@
 
 ``baselines.mintime`` with ``Limits(v_max, a_par_max=g, a_perp_max=g, friction="ellipse")``
 and ``scale`` = the friction field: a point mass on a friction circle of radius ``mu(x) g``
-at its position, the walls less the planner's margin (or the plant's, ``oracle_margin``) and its steering limit
-(``kappa_max``). That is the physical limit the closed loop learns toward (the planner
+at its position, the walls less the planner's margin (or the plant's, ``oracle_margin``)
+and its steering limit (``kappa_max``). That is the physical limit the closed loop learns toward (the planner
 starts from the nominal 5 / 7 m/s^2 box or ellipse and the map M scales it towards
 ``mu g``); the car's own limits (tyre saturation knee, drive limit) make the gap of even a
 perfect loop a few percent.
@@ -49,6 +49,13 @@ def margin_of(config, which: str = "planner") -> float:
     return float(config.vehicle.margin if which == "planner" else 0.5 * config.sim.width)
 
 
+def describe(config, margin: str = "planner", walls: str = "widths") -> str:
+    """The oracle's corridor in words, for a summary's footnote."""
+    who = "the planner" if margin == "planner" else "the plant"
+    corridor = "the track's widths" if walls == "widths" else "the map's sdf"
+    return f"{who}'s margin {margin_of(config, margin):.3f} m, from {corridor}"
+
+
 def identity(track, friction, config, step: float, walls: str, margin: str = "planner") -> dict:
     """What an oracle depends on (the cache key)."""
     from jaxrace import checkpoint
@@ -80,8 +87,8 @@ def solve(track, friction, config, step: float = 0.2, walls: str = "widths",
     errors = []
     for method, scale, extra in attempts:
         try:
-            res = mintime(track, limits, margin_of(config, margin), step=step, scale=scale, walls=walls,
-                          kappa_max=v.kappa_max, **extra)
+            res = mintime(track, limits, margin_of(config, margin), step=step, scale=scale,
+                          walls=walls, kappa_max=v.kappa_max, **extra)
         except (RuntimeError, ValueError) as exc:
             errors.append(f"{method}: {exc}")
             continue

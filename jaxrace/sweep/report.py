@@ -135,10 +135,10 @@ def _spread(values, digits: int = 3) -> str:
 
 
 def summary_markdown(rows: Sequence[dict], title: str = "jaxrace sweep",
-                     oracle_walls: str = "the planner's margin") -> str:
+                     oracle_walls: str = "the planner's margin, from the track's widths") -> str:
     """A short Markdown table: one line per (track, scenario, setting), mean over the seeds
     (min-max in brackets where there are several); ``oracle_walls`` says in the footnote
-    which corridor the oracle had."""
+    which corridor the oracle had (``sweep.oracle.describe``)."""
     groups: dict = {}
     for r in rows:
         groups.setdefault((r["track"], r["scenario"], r["setting"]), []).append(r)

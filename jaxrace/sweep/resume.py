@@ -99,5 +99,5 @@ class ResumeMixin:
             return  # a failed solve is not cached: a resumed sweep tries again
         ident = oracle_identity(plan.track, plan.frictions[scenario], plan.configs[0],
                                 self.spec.oracle_step, self.spec.oracle_walls,
-                               self.spec.oracle_margin)
+                                self.spec.oracle_margin)
         self.run.write_json(f"oracle/{plan.name}/{scenario}.json", {**result, "identity": ident})

@@ -35,7 +35,7 @@ import numpy as np
 from jaxrace import checkpoint
 from jaxrace import config as config_mod
 from jaxrace.sweep import engine, executors, report
-from jaxrace.sweep.oracle import margin_of, solve as oracle_solve
+from jaxrace.sweep.oracle import describe as describe_oracle, solve as oracle_solve
 from jaxrace.sweep.plan import group_identity, plan_sweep, static_identity, sweep_identity
 from jaxrace.sweep.resume import ResumeMixin
 from jaxrace.sweep.spec import SweepError, SweepSpec, dumps_sweep, scenario_label
@@ -170,10 +170,7 @@ class _Driver(ResumeMixin):
     def write_summary(self) -> list:
         rows = self.summary_rows()
         self.run.write_text("summary.csv", report.csv_text(rows, report.SUMMARY_COLUMNS))
-        spec = self.spec
-        who = "the planner" if spec.oracle_margin == "planner" else "the plant"
-        corridor = "the track's widths" if spec.oracle_walls == "widths" else "the map's sdf"
-        walls = f"{who}'s margin {margin_of(spec.config, spec.oracle_margin):.3f} m, from {corridor}"
+        walls = describe_oracle(self.spec.config, self.spec.oracle_margin, self.spec.oracle_walls)
         self.run.write_text("summary.md", report.summary_markdown(rows, oracle_walls=walls))
         return rows
 
