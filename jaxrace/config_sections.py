@@ -105,7 +105,10 @@ class AdaptConfig:
       relative_progress: exponent r of the progressive step ``M += K e M^r`` (1: relative,
         so a cell lowered after a failure creeps back slowly; 0: the paper's additive step).
       w_plus: gain of errors below e_th [1/m] (positive: raise the limits).
-      w_minus: gain of errors at or above e_th [1/m] (negative: lower the limits).
+      w_minus: gain of errors at or above e_th [1/m] (negative: lower the limits). -2
+        (-4 before the tyre identification): the first failure at mu 0.6 then lowers a cell
+        by at most K w_minus e_max = 0.4 instead of 0.8, and the loop ends 2-3 % above the
+        OCP on kidney and f1_aut instead of 17-20 % (benchmarks/README.md).
       R: measurement-noise variance of the map update.
       Q: process-noise variance added at each update.
       V0: initial variance of every cell.
@@ -129,10 +132,21 @@ class AdaptConfig:
         the nominal limits corners where braking and turning overlap fail without any
         tracking-error warning on the lap before; with the ellipse the error rises first.
       failure_backoff: after a lap that crashed or reached ``e_th`` anywhere, the gain of
-        all later progressive steps is multiplied by this (1: off). Under uniform grip all
-        corners near the limit rise together; lowering only the one that failed lets the
-        next one cross a lap later, so without it medium grip crashed on alternate laps.
+        all later progressive steps is multiplied by this (1: off, the default). On the
+        kinematic plant (no warning before a crash) it was 0.5: lowering only the corner that
+        failed let the next one cross a lap later, and medium grip crashed on alternate laps.
+        On the ST car with the identified tyres it only froze the map: at mu 0.9 f1_aut
+        gained 4.2 % with it and 9.0 % without, no crash either way.
       explore: the planner optimises on ``M + explore sqrt(V)`` (optimism where unsure).
+      limit_map: "single" (the paper: one scale factor M per cell scales both limits) or
+        "split" (a longitudinal M and a lateral M_perp per cell, each with its variance;
+        every error updates them by the share each limit had at the sample,
+        ``feedback.limit_shares``). One factor scales a fixed 5 x 7 ellipse; a tyre gives
+        a circle of radius mu g, and the ST car's braking is not bounded by grip at all.
+      identify_slip: after every lap, refit the friction of the MPC's tyre-slip model
+        (``sim.mpc_slip_mu`` is its first value) to the poses the car was seen at
+        (``jaxrace.tyre_identification``; dynamic plants only). The planner is still told
+        nothing: the fit reads the car's own observed slip, as a real car's would.
       conservative: size of the update where the car failed: "slide" (the paper's
         ``w_minus * e_hat``, saturating at e_max) or "grip" (``feedback.grip_errors``: the cell
         moves toward the grip the car executed in the last ``grip_window`` seconds before it
@@ -147,7 +161,7 @@ class AdaptConfig:
     e_max: float = 0.30
     relative_progress: float = 1.0
     w_plus: float = 1.0
-    w_minus: float = -4.0
+    w_minus: float = -2.0
     R: float = 0.05
     Q: float = 0.001
     V0: float = 0.1
@@ -160,8 +174,10 @@ class AdaptConfig:
     spread: str = "corridor"
     gate_by_utilisation: bool = True
     limits: str = "ellipse"
-    failure_backoff: float = 0.5
+    failure_backoff: float = 1.0
     explore: float = 0.0
+    limit_map: str = "single"
+    identify_slip: bool = True
     conservative: str = "slide"
     grip_window: float = 0.5
     grip_safety: float = 0.05

@@ -5,6 +5,12 @@ with ``M`` bilinearly interpolated between grid nodes (``jaxrace.grid`` conventi
 ``M[ix, iy]`` at ``origin + (ix, iy) * resolution``). ``V`` holds the variance of each
 node's estimate for the Kalman-like update (``jaxrace.feedback``).
 
+The *split* map (``M_perp`` given) scales the lateral limit by its own factor,
+``a_perp_max(q) = M_perp(q) * a_perp_nominal``, with its own variance ``V_perp``; ``M``
+then scales the longitudinal limit alone. One factor scales an ellipse of fixed aspect
+(5 x 7 m/s^2 by default), while a tyre gives a circle of radius ``mu g`` and the ST car's
+braking is not bounded by the tyres at all; two factors can represent either.
+
 Every field is an array, so a ``ConstraintMap`` is a pytree of leaves: pass it to a
 jitted function as an argument and a changed ``M`` (same shape) recompiles nothing.
 """
@@ -36,6 +42,8 @@ class ConstraintMap(NamedTuple):
       resolution: () node spacing [m].
       a_par_nominal: () nominal longitudinal acceleration limit [m/s^2].
       a_perp_nominal: () nominal lateral acceleration limit [m/s^2].
+      M_perp, V_perp: (NX, NY) lateral scale factors and their variances of a split map,
+        or None (the paper's single M scales both limits).
     """
 
     M: jnp.ndarray
@@ -44,6 +52,13 @@ class ConstraintMap(NamedTuple):
     resolution: jnp.ndarray
     a_par_nominal: jnp.ndarray
     a_perp_nominal: jnp.ndarray
+    M_perp: jnp.ndarray | None = None
+    V_perp: jnp.ndarray | None = None
+
+    @property
+    def split(self) -> bool:
+        """The lateral limit has its own scale factors (``M_perp``)."""
+        return self.M_perp is not None
 
     @classmethod
     def create(cls, bounds, resolution: float = AdaptConfig.map_resolution, M0: float = 1.0, V0: float = V0,
@@ -118,20 +133,38 @@ def _bounding_box(bounds) -> tuple[float, float, float, float]:
     return float(pts[:, 0].min()), float(pts[:, 1].min()), float(pts[:, 0].max()), float(pts[:, 1].max())
 
 
+def split_map(cmap: ConstraintMap) -> ConstraintMap:
+    """The map with a lateral channel: ``M_perp``, ``V_perp`` start as copies of M, V
+    (a split map is returned as it is)."""
+    if cmap.split:
+        return cmap
+    return cmap._replace(M_perp=jnp.asarray(cmap.M), V_perp=jnp.asarray(cmap.V))
+
+
 def scale_at(cmap: ConstraintMap, xy):
     """Scale factor M(q) at world points xy (..., 2) [m] -> (...,) (bilinear, clamped
-    outside the grid); jittable. The one lookup of the map: ``limits_at`` uses it."""
+    outside the grid); jittable. The longitudinal (and, unless split, lateral) factor."""
     return grid_lookup(cmap.grid, xy)
+
+
+def lateral_scale_at(cmap: ConstraintMap, xy):
+    """Lateral scale factor at world points xy (..., 2) [m] -> (...,): M_perp(q) on a
+    split map, else M(q)."""
+    if not cmap.split:
+        return scale_at(cmap, xy)
+    return grid_lookup(Grid(cmap.M_perp, cmap.origin, cmap.resolution), xy)
 
 
 def limits_at(cmap: ConstraintMap, xy):
     """Acceleration limits at world points xy (..., 2) [m].
 
     Returns:
-      (a_par_max, a_perp_max), each (...,) [m/s^2] = M(q) * nominal.
+      (a_par_max, a_perp_max), each (...,) [m/s^2] = M(q) * a_par_nominal and
+      M_perp(q) (split map) or M(q) times a_perp_nominal.
     """
     m = scale_at(cmap, xy)
-    return m * cmap.a_par_nominal, m * cmap.a_perp_nominal
+    m_perp = lateral_scale_at(cmap, xy) if cmap.split else m
+    return m * cmap.a_par_nominal, m_perp * cmap.a_perp_nominal
 
 
 def with_scale(cmap: ConstraintMap, M, V=None) -> ConstraintMap:

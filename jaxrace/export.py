@@ -10,7 +10,8 @@ Every writer here is I/O at the edge of the data flow; the arrays come from
 - ``summary.json``: strict JSON (no NaN: ``null``) with the lap time, the checks, the budget;
 - ``config.toml``: the configuration that ran (``--config`` reads it back);
 - ``track.csv``: the centerline and widths the run used (``jaxrace export`` reads it);
-- ``constraint_map.npz`` (closed loop): ``M, V, origin, resolution`` of the learnt map.
+- ``constraint_map.npz`` (closed loop): ``M, V, origin, resolution`` of the learnt map
+  (and ``M_perp, V_perp``, its lateral channel, where ``adapt.limit_map = "split"``).
 """
 from __future__ import annotations
 
@@ -138,15 +139,22 @@ def write_raceline(result, track, out_dir, *, summary: dict | None = None) -> li
 
 def _learnt(result) -> bool:
     cmap = result.constraint_map
-    return cmap is not None and not np.allclose(np.asarray(cmap.M), 1.0)
+    if cmap is None:
+        return False
+    channels = [cmap.M] + ([cmap.M_perp] if getattr(cmap, "M_perp", None) is not None else [])
+    return not all(np.allclose(np.asarray(m), 1.0) for m in channels)
 
 
 def write_constraint_map(cmap, out_dir) -> Path:
-    """``constraint_map.npz`` (M, V (NX, NY), origin (2,) [m], resolution () [m]) in out_dir."""
+    """``constraint_map.npz`` (M, V (NX, NY), origin (2,) [m], resolution () [m]; a split
+    map adds its lateral channel M_perp, V_perp) in out_dir."""
     path = Path(out_dir) / "constraint_map.npz"
     tmp = path.with_name(path.name + ".tmp.npz")
+    lateral = {}
+    if getattr(cmap, "M_perp", None) is not None:
+        lateral = {"M_perp": np.asarray(cmap.M_perp), "V_perp": np.asarray(cmap.V_perp)}
     np.savez(tmp, M=np.asarray(cmap.M), V=np.asarray(cmap.V), origin=np.asarray(cmap.origin),
-             resolution=np.asarray(cmap.resolution))
+             resolution=np.asarray(cmap.resolution), **lateral)
     os.replace(tmp, path)
     return path
 
@@ -155,7 +163,7 @@ def write_laps_csv(records, path) -> Path:
     """The per-lap table (one row per ``loop.LapRecord``) as CSV."""
     path = Path(path)
     fields = ["lap", "planned_lap_time", "executed_lap_time", "max_e_hat", "mean_e_hat", "crashed",
-              "map_min", "map_max", "cells_updated", "generations"]
+              "map_min", "map_max", "cells_updated", "generations", "mpc_slip_mu"]
     lines = [",".join(fields)]
     for r in records:
         lines.append(",".join(_csv_value(getattr(r, f)) for f in fields))

@@ -7,7 +7,8 @@ centerline the run used, jaxrace's centerline CSV in world coordinates; required
 ``config.toml`` (limits; default Config if missing), ``summary.json`` (its
 ``lap_time_s`` is the lap time T the curve is timed at; else the NURBS' own T), and for
 closed-loop runs ``constraint_map.npz`` (``M, V, origin (2,), resolution ()``, in the
-frame of the NURBS). The NURBS may be in the track's local frame (see
+frame of the NURBS; a split map's ``M_perp, V_perp`` are merged into one scale, the lower
+of the two channels per node). The NURBS may be in the track's local frame (see
 ``_curve_frame``: ``"frame"`` in nurbs.json, else whichever frame puts it inside the
 corridor); the exports are shifted to world.
 
@@ -98,6 +99,13 @@ def _load_constraint_map(path: Path):
                 raise ExportError(f"{path}: missing array(s) {', '.join(missing)} "
                                   f"(expected M, V, origin (2,), resolution ())")
             M, V = np.asarray(z["M"], np.float64), np.asarray(z["V"], np.float64)
+            if "M_perp" in z.files and "V_perp" in z.files:
+                # a split map (adapt.limit_map = "split"): the exports carry one scale per
+                # point, so they take the lower of the two channels (the safe one)
+                M_perp = np.asarray(z["M_perp"], np.float64)
+                if M_perp.shape == M.shape:
+                    M = np.minimum(M, M_perp)
+                    V = np.maximum(V, np.asarray(z["V_perp"], np.float64))
             origin = np.asarray(z["origin"], np.float64).reshape(-1)
             res = float(np.asarray(z["resolution"]).reshape(()))
     except (OSError, ValueError) as exc:

@@ -31,6 +31,11 @@ near those samples.
   sideways into cells still at the optimistic prior and fail again.
 * Kalman-like update of each measured cell: ``K = V / (V + R)``,
   ``M += K e`` (clipped to ``[M_min, M_max]``), ``V = (1 - K) V + Q``.
+* A *split* map (``ConstraintMap.M_perp``) has one such update per channel: each
+  reference sample's error goes to the longitudinal and the lateral channel by how much
+  of its limit use each limit carried (``limit_shares``, ``channel_weights``), so
+  a failure in a pure corner lowers only the lateral limit and a straight braking
+  zone only the longitudinal one.
 
 All functions are pure, jittable and work on arrays; no Python loop over samples.
 """
@@ -211,6 +216,44 @@ def limit_utilisation(speed, curvature, a_par, a_par_max, a_perp_max, combined: 
     if combined:
         return jnp.sqrt(r_par * r_par + r_perp * r_perp)
     return jnp.maximum(r_par, r_perp)
+
+
+#: A split map's channel whose weight (``channel_weights``) at a sample is below this is not
+#: measured by it: its scale factor and its variance stay (no information, no confidence).
+SHARE_MIN = 0.05
+
+
+def limit_shares(speed, curvature, a_par, a_par_max, a_perp_max, combined: bool = False):
+    """((K,), (K,)) how much of its limit use each reference sample owes to the
+    longitudinal and to the lateral limit, for a split map's blame (they sum to 1).
+
+    With ``r_par = |a_par| / a_par_max`` and ``r_perp = v^2 |kappa| / a_perp_max``: the
+    ellipse (``combined``) shares ``r^2 / (r_par^2 + r_perp^2)`` (each channel's part of
+    the squared norm that reaches 1 at the limit); the box gives all to the larger ratio
+    (the limit that binds). A sample using neither limit splits evenly.
+
+    Args: speed (K,) [m/s], curvature (K,) [1/m], a_par (K,) [m/s^2]; limits (K,) [m/s^2].
+    """
+    r_par = jnp.abs(a_par) / jnp.maximum(a_par_max, 1e-9)
+    r_perp = speed * speed * jnp.abs(curvature) / jnp.maximum(a_perp_max, 1e-9)
+    if combined:
+        q_par, q_perp = r_par * r_par, r_perp * r_perp
+        total = q_par + q_perp
+        share_par = jnp.where(total > 0, q_par / jnp.where(total > 0, total, 1.0), 0.5)
+    else:
+        share_par = jnp.where(r_par > r_perp, 1.0, jnp.where(r_par < r_perp, 0.0, 0.5))
+    return share_par, 1.0 - share_par
+
+
+def channel_weights(share_par, share_perp):
+    """((K,), (K,)) the part of each sample's error a split map's channels take:
+    ``share / max(share_par, share_perp)``. The channel whose limit dominated takes the
+    whole error, as the single map would; the other in proportion (both all of it where
+    the two limits shared evenly, none where a limit was unused). Dividing the error by
+    the shares instead halves every step where braking and turning overlap, and the map
+    then learns slower than the single one (f1_aut, mu 1.1: 4.6 % in 15 laps against 6.8 %)."""
+    top = jnp.maximum(jnp.maximum(share_par, share_perp), 1e-12)
+    return share_par / top, share_perp / top
 
 
 def executed_grip(states, valid, period, a_par_nominal, a_perp_nominal, combined: bool,

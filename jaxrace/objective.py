@@ -25,7 +25,7 @@ import numpy as np
 
 from jaxrace import nurbs, timing
 from jaxrace.config import OptimizerConfig as _O, VehicleConfig as _V
-from jaxrace.constraint_map import ConstraintMap, scale_at
+from jaxrace.constraint_map import ConstraintMap, lateral_scale_at, scale_at
 from jaxrace.grid import bilinear
 
 #: Cost of a candidate whose cost is not finite [s]; representable in float32.
@@ -122,9 +122,10 @@ def _penalties_xy(cx, cy, d1x, d1y, d2x, d2y, sdf, sdf_origin, sdf_resolution, p
 
 def _terms_xy(comps, sdf, sdf_origin, sdf_resolution, cmap, params, combined: bool = False) -> ObjectiveTerms:
     cx, cy, d1x, d1y, d2x, d2y = comps
-    scale = scale_at(cmap, jnp.stack([cx, cy], axis=-1))
-    T = timing.lap_time_scaled_xy(d1x, d1y, d2x, d2y, scale, cmap.a_par_nominal,
-                                  cmap.a_perp_nominal, params.v_max, combined)
+    xy = jnp.stack([cx, cy], axis=-1)
+    scale_perp = lateral_scale_at(cmap, xy) if cmap.split else None
+    T = timing.lap_time_scaled_xy(d1x, d1y, d2x, d2y, scale_at(cmap, xy), cmap.a_par_nominal,
+                                  cmap.a_perp_nominal, params.v_max, combined, scale_perp)
     phi_dist, phi_curv = _penalties_xy(cx, cy, d1x, d1y, d2x, d2y, sdf, sdf_origin,
                                        sdf_resolution, params)
     cost = T + params.lambda_dist * phi_dist + params.lambda_curv * phi_curv

@@ -226,19 +226,28 @@ def plot_lap_times(laps, static_lap_time: float | None = None, ax=None, *, title
     return _finish(ax, "lap", "lap time [s]", title or "lap times")
 
 
-def plot_constraint_map(track, cmap, ax=None, *, title=None, vmin=0.0, vmax=2.0):
-    """The constraint map's scale factors over the track: below 1 blue, above 1 red."""
+def plot_constraint_map(track, cmap, ax=None, *, title=None, vmin=0.0, vmax=2.0, channel=None):
+    """The constraint map's scale factors over the track: below 1 blue, above 1 red.
+
+    ``channel``: "M" or, on a split map, "M_perp" (its lateral factors; the default there,
+    since corners show in it)."""
     from matplotlib.colors import TwoSlopeNorm
 
-    ax = plot_track(track, ax, title=title or f"{track.name}: constraint map M")
-    M = np.asarray(cmap.M)
+    split = getattr(cmap, "M_perp", None) is not None
+    channel = channel or ("M_perp" if split else "M")
+    what = {"M": "M (longitudinal)" if split else "M", "M_perp": "M_perp (lateral)"}[channel]
+    ax = plot_track(track, ax, title=title or f"{track.name}: constraint map {what}")
+    M = np.asarray(getattr(cmap, channel))
     xs, ys = cmap.node_xy()
     r = float(cmap.resolution)
     norm = TwoSlopeNorm(vcenter=1.0, vmin=min(vmin, float(M.min()) - 1e-6),
                         vmax=max(vmax, float(M.max()) + 1e-6))
     im = ax.imshow(M.T, origin="lower", cmap="bwr", norm=norm, alpha=0.55,
                    extent=(xs[0] - r / 2, xs[-1] + r / 2, ys[0] - r / 2, ys[-1] + r / 2), zorder=1)
-    ax.figure.colorbar(im, ax=ax, shrink=0.7, label="M (scale of the acceleration limits)")
+    ax.figure.colorbar(im, ax=ax, shrink=0.7,
+                       label=f"{what}: scale of the {'lateral ' if channel == 'M_perp' else ''}"
+                             f"{'longitudinal ' if split and channel == 'M' else ''}acceleration limit"
+                             f"{'' if split else 's'}")
     return ax
 
 

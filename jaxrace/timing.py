@@ -129,7 +129,7 @@ def lap_time_xy(d1x, d1y, d2x, d2y, a_par_max, a_perp_max, v_max, combined: bool
 
 
 def lap_time_scaled_xy(d1x, d1y, d2x, d2y, scale, a_par_nominal, a_perp_nominal, v_max,
-                       combined: bool = False):
+                       combined: bool = False, scale_perp=None):
     """``lap_time_xy`` with limits ``scale * nominal`` (scale (S,), nominal limits ()) -> () [s].
 
     Equal to ``lap_time_xy(..., scale * a_par_nominal, scale * a_perp_nominal, v_max)``
@@ -137,13 +137,21 @@ def lap_time_scaled_xy(d1x, d1y, d2x, d2y, scale, a_par_nominal, a_perp_nominal,
     ``max(|a_par1| / A, |a_perp1| / B) / scale``. Under jit the map lookup behind
     ``scale`` is then fused into one consumer instead of being recomputed for each
     limit (measured 3x on the lookup alone).
+
+    ``scale_perp`` (S,): a split map's lateral factors; ``scale`` then scales the
+    longitudinal limit alone (``lap_time_xy`` with ``scale * A``, ``scale_perp * B``).
     """
     v1, ap1, an1 = unit_profiles_xy(d1x, d1y, d2x, d2y)
     lo = jnp.minimum(a_par_nominal, a_perp_nominal)
-    s = jnp.maximum(scale, LIMIT_FLOOR / jnp.maximum(lo, LIMIT_FLOOR))
-    acc = _acceleration_t2(jnp.abs(ap1) / jnp.maximum(a_par_nominal, LIMIT_FLOOR),
-                           jnp.abs(an1) / jnp.maximum(a_perp_nominal, LIMIT_FLOOR), combined)
-    t2 = jnp.maximum((v1 / v_max) ** 2, acc / s)
+    floor = LIMIT_FLOOR / jnp.maximum(lo, LIMIT_FLOOR)
+    s = jnp.maximum(scale, floor)
+    r_par = jnp.abs(ap1) / jnp.maximum(a_par_nominal, LIMIT_FLOOR)
+    r_perp = jnp.abs(an1) / jnp.maximum(a_perp_nominal, LIMIT_FLOOR)
+    if scale_perp is None:
+        acc = _acceleration_t2(r_par, r_perp, combined) / s
+    else:
+        acc = _acceleration_t2(r_par / s, r_perp / jnp.maximum(scale_perp, floor), combined)
+    t2 = jnp.maximum((v1 / v_max) ** 2, acc)
     return jnp.sqrt(jnp.max(t2, axis=-1))
 
 

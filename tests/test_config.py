@@ -36,6 +36,8 @@ def test_yaml_and_overrides(tmp_path):
     ("adapt", "w_minus", 1.0, "w_minus must be negative"),
     ("adapt", "e_max", 0.05, "e_max must be >= e_th"),
     ("adapt", "spread", "disc", "spread must be"),
+    ("adapt", "limit_map", "both", "limit_map must be 'single' or 'split'"),
+    ("adapt", "identify_slip", "yes", "identify_slip"),
     ("vehicle", "margin", float("nan"), "must be finite"),
 ])
 def test_bad_values(section, key, value, match):

@@ -273,5 +273,5 @@ def test_blame_uses_the_given_conservative_errors_where_samples_fail():
     res = fb.blame(a_par, e_hat, i_min, jnp.ones(j, bool), params, 40, conservative=cons)
     ref = fb.blame(a_par, e_hat, i_min, jnp.ones(j, bool), params, 40)
     assert float(res.modulated[8]) == -0.25                    # the failing sample
-    assert float(ref.modulated[8]) == pytest.approx(-4.0 * 0.2)
+    assert float(ref.modulated[8]) == pytest.approx(params.w_minus * 0.2)
     np.testing.assert_array_equal(np.asarray(res.modulated[:8]), np.asarray(ref.modulated[:8]))

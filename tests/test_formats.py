@@ -502,3 +502,27 @@ def test_cli_export(tmp_path, oval, capsys):
     assert args.func(args) == 2
     err = capsys.readouterr().err
     assert err.startswith("jaxrace: error: ") and "nothing" in err
+
+
+def test_export_of_a_split_map_takes_the_lower_channel(tmp_path, oval):
+    """A split map's constraint_map.npz (``export.write_constraint_map`` with M_perp, V_perp)
+    exports one scale per node: the lower of the two channels."""
+    from jaxrace import export
+    from jaxrace.constraint_map import ConstraintMap, split_map
+
+    run = tmp_path / "run"
+    make_run(run, oval)
+    cmap = split_map(ConstraintMap.create(oval, resolution=0.25))
+    xs, _ = cmap.node_xy()
+    M = np.where(xs[:, None] > 2.0, 1.3, 0.9) + 0 * cmap.M      # longitudinal: low at x <= 2
+    M_perp = np.where(xs[:, None] > 2.0, 0.7, 1.2) + 0 * cmap.M  # lateral: low at x > 2
+    cmap = cmap._replace(M=M, M_perp=M_perp)
+    export.write_constraint_map(cmap, run)
+    with np.load(run / "constraint_map.npz") as z:
+        assert {"M", "V", "M_perp", "V_perp"} <= set(z.files)
+        np.testing.assert_array_equal(z["M_perp"], M_perp)
+    res = export_run(run, "tum", 0.1, run / "out")
+    back = formats.read_constraint_map_png(run / "out" / "constraint_map.yaml")
+    assert np.abs(back.M - np.minimum(M, M_perp)).max() <= 0.5 * back.scale + 1e-12
+    assert res.info["constraint_map"]["M_along_min"] == pytest.approx(0.7)
+    assert res.info["constraint_map"]["M_along_max"] == pytest.approx(0.9)

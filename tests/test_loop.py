@@ -14,7 +14,7 @@ from jaxrace.vehicle import uniform_friction
 
 SMALL = {"optimizer": {"n_control": 16, "n_samples": 300, "generations": 10, "block": 5,
                        "polish_steps": 800},
-         "adapt": {"generations_per_lap": 5, "polish_steps": 200}}
+         "adapt": {"generations_per_lap": 5, "polish_steps": 200, "failure_backoff": 0.5}}
 
 
 def friction(track, mu):
@@ -128,3 +128,112 @@ def test_loop_config_sets_the_limit_model():
     assert loop_config(cfg).vehicle.combined
     keep = load(None, {"adapt": {"limits": "vehicle"}})
     assert loop_config(keep) is keep
+
+
+def stadium_lap(K=480, half=4.0, R=2.5, v=4.0, a_straight=2.0, a_turn=0.01):
+    """A stadium reference (straights along x at y = +-R, semicircles of radius R), samples
+    uniform in arc length, with a_par = +a_straight on each straight's first half and
+    -a_straight on its second, -a_turn before each turn's apex and +a_turn after it:
+    sign changes mid-straight and at the apexes only. Returns (Reference, s) where s (K,)
+    says which part each sample is on: 0 straight accelerating, 1 braking, 2 turn before
+    the apex, 3 after it."""
+    from jaxrace.reference import Reference
+    L_s, L_c = 2 * half, np.pi * R
+    total = 2 * (L_s + L_c)
+    s = np.arange(K) * total / K
+    xy, heading, curv, a_par, part = (np.zeros((K, 2)), np.zeros(K), np.zeros(K), np.zeros(K),
+                                      np.zeros(K, int))
+    for k, sk in enumerate(s):
+        lap_half, x = divmod(sk, L_s + L_c)
+        sign = 1.0 if lap_half == 0 else -1.0          # first straight at y = -R heading +x
+        if x < L_s:
+            xy[k] = (sign * (-half + x), -sign * R)
+            heading[k] = 0.0 if sign > 0 else np.pi
+            a_par[k], part[k] = (a_straight, 0) if x < half else (-a_straight, 1)
+        else:
+            phi = (x - L_s) / R                         # angle turned in this semicircle
+            centre = np.array([sign * half, 0.0])
+            xy[k] = centre + R * np.array([sign * np.sin(phi), -sign * np.cos(phi)])
+            heading[k] = phi + (0.0 if sign > 0 else np.pi)
+            curv[k] = 1.0 / R
+            a_par[k], part[k] = (-a_turn, 2) if phi < np.pi / 2 else (a_turn, 3)
+    ref = Reference(jnp.asarray(xy), jnp.asarray(heading), jnp.full(K, v), jnp.asarray(curv),
+                    jnp.asarray(a_par), jnp.asarray(total / v))
+    return ref, part
+
+
+def synthetic_lap(ref, fail_at=None, e_ok=0.02, e_fail=0.3):
+    """A LapResult driven exactly on the reference samples (i_min = k) with tracking error
+    e_ok everywhere and e_fail at sample ``fail_at``."""
+    from jaxrace.sim import LapResult
+    K = ref.xy.shape[0]
+    e = np.full(K, e_ok)
+    if fail_at is not None:
+        e[fail_at] = e_fail
+    states = jnp.concatenate([ref.xy, ref.heading[:, None], jnp.zeros((K, 1)), ref.speed[:, None]], 1)
+    return LapResult(t=jnp.arange(K) * 0.05, states=states, inputs=jnp.zeros((K, 2)),
+                     e_hat=jnp.asarray(e), i_min=jnp.arange(K, dtype=jnp.int32),
+                     valid=jnp.ones(K, bool), lap_completed=jnp.asarray(True),
+                     lap_time=ref.T, crashed=jnp.asarray(False), crash_index=jnp.asarray(-1),
+                     spun=jnp.asarray(False))
+
+
+@pytest.mark.parametrize("limits", ["ellipse", "box"])
+def test_split_blame_changes_only_the_channel_whose_limit_was_active(setup, limits):
+    """Split map (``limit_map = "split"``): a failure in a turn past its apex (blame region:
+    apex -> failure, all cornering) changes only the lateral channel; a failure in a
+    straight braking zone (region: mid-straight -> failure) only the longitudinal one.
+    Compared with the same lap without the failure, the other channel is bit-identical
+    (M and V), and the failing channel drops at the failure."""
+    from jaxrace.constraint_map import lateral_scale_at, scale_at, split_map
+    track, config, problem, state = setup
+    cfg = dataclasses.replace(config, vehicle=dataclasses.replace(config.vehicle, limits=limits))
+    p = dataclasses.replace(problem, config=cfg)
+    cmap = split_map(jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), p.cmap))
+    ref, part = stadium_lap()
+    fb = loop.loop_gains(cfg).feedback
+    clean = loop.learn(p, cmap, ref, synthetic_lap(ref), fb)
+    assert not bool(clean.failed)
+    for fail_part, changed, kept in ((3, "M_perp", "M"), (1, "M", "M_perp")):
+        idx = np.flatnonzero(part == fail_part)
+        k = int(idx[len(idx) * 3 // 4])
+        failed = loop.learn(p, cmap, ref, synthetic_lap(ref, k), fb)
+        assert bool(failed.failed)
+        np.testing.assert_array_equal(np.asarray(getattr(failed.cmap, kept)),
+                                      np.asarray(getattr(clean.cmap, kept)))
+        V_kept = "V" if kept == "M" else "V_perp"
+        np.testing.assert_array_equal(np.asarray(getattr(failed.cmap, V_kept)),
+                                      np.asarray(getattr(clean.cmap, V_kept)))
+        lookup = lateral_scale_at if changed == "M_perp" else scale_at
+        at = ref.xy[k]
+        assert float(lookup(failed.cmap, at)) < float(lookup(clean.cmap, at)) - 0.05
+        assert float(lookup(failed.cmap, at)) < 1.0
+
+
+def test_split_loop_state_steps_and_checkpoints(setup):
+    """``limit_map = "split"``: the loop state carries M_perp and V_perp, a lap updates both
+    channels, and the checkpoint round-trips them."""
+    track, config, problem, state = setup
+    cfg = dataclasses.replace(config, adapt=dataclasses.replace(config.adapt, limit_map="split"))
+    p = dataclasses.replace(problem, config=cfg)
+    s0 = loop.init_state(p, state.theta, state.cma, generations=int(state.generations))
+    assert s0.M_perp is not None and s0.M_perp.shape == s0.M.shape
+    new, laps = loop.run(p, s0, friction(track, 1.05), 1)
+    assert not laps[0].crashed
+    assert not np.array_equal(np.asarray(new.M), np.asarray(new.M_perp))   # two channels learned
+    assert float(jnp.max(new.M_perp)) > 1.0 and float(jnp.max(new.M)) > 1.0
+    back, _ = loop.state_from_arrays(s0, loop.state_arrays(new, laps))
+    np.testing.assert_array_equal(np.asarray(back.M_perp), np.asarray(new.M_perp))
+    np.testing.assert_array_equal(np.asarray(back.V_perp), np.asarray(new.V_perp))
+
+
+@pytest.mark.parametrize("mu", [0.6, 1.05])
+def test_the_loop_fits_the_mpc_tyres_to_the_lap_it_drove(setup, mu):
+    """``adapt.identify_slip`` (default): lap 1 is driven with the MPC's tyres at
+    ``sim.mpc_slip_mu`` (1.0); the next lap's model has the plant's friction to 5 %, from the
+    observed poses alone (also after a lap that crashed, as at mu 0.6 on the nominal plan)."""
+    track, config, problem, state = setup
+    assert config.adapt.identify_slip and config.sim.plant == "st"
+    new, laps = loop.run(problem, state, friction(track, mu), 1)
+    assert laps[0].mpc_slip_mu == pytest.approx(config.sim.mpc_slip_mu)
+    assert float(new.mpc_slip_mu) == pytest.approx(mu, rel=0.05)

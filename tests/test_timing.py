@@ -7,7 +7,7 @@ from scipy.interpolate import RegularGridInterpolator
 from scipy.optimize import brentq
 
 from jaxrace import nurbs, timing
-from jaxrace.constraint_map import ConstraintMap, limits_at
+from jaxrace.constraint_map import ConstraintMap, limits_at, split_map
 
 
 def circle_derivs(R, S, center=(0.0, 0.0)):
@@ -202,3 +202,29 @@ def test_elliptic_limit_time_scaling():
     d = (cs.d1[:, 0], cs.d1[:, 1], cs.d2[:, 0], cs.d2[:, 1])
     np.testing.assert_allclose(float(timing.lap_time_scaled_xy(*d, 1.0, A, B, v_max, combined=True)), T,
                                rtol=1e-14)
+
+
+@pytest.mark.parametrize("combined", [False, True])
+def test_split_map_lap_time_is_the_two_limit_form_and_reaches_the_friction_circle(combined):
+    """A split map (``M_perp``): ``lap_time_scaled_xy`` with ``scale_perp`` equals
+    ``lap_time_xy`` with limits ``M A`` and ``M_perp B``; the objective's lookup gives the
+    same, and a circle of radius R on M_perp = mu g / B laps in 2 pi R / sqrt(mu g R)
+    (the friction circle, which one M scaling 5 x 7 cannot give both ways)."""
+    spec, theta, cs = random_curve(5)
+    rng = np.random.default_rng(5)
+    s_par = jnp.asarray(rng.uniform(0.1, 2.0, cs.c.shape[0]))
+    s_perp = jnp.asarray(rng.uniform(0.1, 2.0, cs.c.shape[0]))
+    d = (cs.d1[:, 0], cs.d1[:, 1], cs.d2[:, 0], cs.d2[:, 1])
+    for v_max in (4.0, 50.0):
+        T_two = timing.lap_time_xy(*d, s_par * 5.0, s_perp * 7.0, v_max, combined)
+        T_split = timing.lap_time_scaled_xy(*d, s_par, 5.0, 7.0, v_max, combined, s_perp)
+        np.testing.assert_allclose(float(T_split), float(T_two), rtol=1e-14)
+    mu_g, R = 1.1 * 9.81, 2.5
+    cmap = split_map(ConstraintMap.create((-5, -5, 5, 5), resolution=0.5))
+    cmap = cmap._replace(M=jnp.full_like(cmap.M, mu_g / 5.0), M_perp=jnp.full_like(cmap.M, mu_g / 7.0))
+    c, d1, d2 = (jnp.asarray(a) for a in circle_derivs(R, 360))
+    T = float(timing.lap_time_on_map(nurbs.CurveSamples(c, d1, d2), cmap, 100.0))
+    np.testing.assert_allclose(T, 2 * np.pi * R / np.sqrt(mu_g * R), rtol=1e-12)
+    a_par, a_perp = limits_at(cmap, c)
+    np.testing.assert_allclose(np.asarray(a_par), mu_g, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(a_perp), mu_g, rtol=1e-12)

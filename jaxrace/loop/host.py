@@ -34,6 +34,7 @@ class Lap(NamedTuple):
     path: np.ndarray
     reference: np.ndarray
     history: np.ndarray
+    mpc_slip_mu: float = math.nan
 
 
 def to_host(record: LapRecord) -> Lap:
@@ -46,7 +47,8 @@ def to_host(record: LapRecord) -> Lap:
                failed=bool(r.failed),
                map_min=float(r.map_min), map_max=float(r.map_max),
                cells_updated=int(r.cells_updated), generations=int(r.generations),
-               path=r.path[r.valid], reference=r.reference, history=hist)
+               path=r.path[r.valid], reference=r.reference, history=hist,
+               mpc_slip_mu=float(r.mpc_slip_mu))
 
 
 def unbatch(record, i: int):
@@ -75,17 +77,18 @@ def run(problem: RacelineProblem, state: LoopState, friction: Grid, laps: int,
 def lap_line(lap: Lap, seconds: float | None = None) -> str:
     """The one-line progress report of a lap."""
     tail = f"; {seconds:.1f} s" if seconds is not None else ""
+    tyres = f"; MPC tyres mu {lap.mpc_slip_mu:.2f}" if lap.mpc_slip_mu > 0 else ""
     return (f"lap {lap.lap:2d}: planned {lap.planned_lap_time:6.3f} s, executed "
             f"{lap.executed_lap_time:6.3f} s, max e_hat {lap.max_e_hat:.3f} m"
             f"{', CRASH' if lap.crashed else ''}{', SPIN' if lap.spun else ''}; map {lap.map_min:.2f}-{lap.map_max:.2f} "
-            f"({lap.cells_updated} cells){tail}")
+            f"({lap.cells_updated} cells){tyres}{tail}")
 
 
 def summary(laps: Sequence[Lap], static_lap_time: float, feedback_start: int) -> dict:
     """Headline figures and the per-lap table of a closed-loop run (plain dict for JSON)."""
     done = [r.executed_lap_time for r in laps if math.isfinite(r.executed_lap_time)]
     keep = ("lap", "planned_lap_time", "executed_lap_time", "max_e_hat", "mean_e_hat", "crashed",
-            "spun", "failed", "map_min", "map_max", "cells_updated", "generations")
+            "spun", "failed", "map_min", "map_max", "cells_updated", "generations", "mpc_slip_mu")
     return {"static_planned_lap_time_s": static_lap_time,
             "first_lap_executed_s": laps[0].executed_lap_time if laps else None,
             "best_executed_lap_time_s": min(done) if done else None,
@@ -209,7 +212,7 @@ def state_from_arrays(template: LoopState, arrays: dict) -> tuple[LoopState, lis
         new.append(jnp.asarray(a, jnp.asarray(leaf).dtype))
     laps, i = [], 0
     while f"lap{i:04d}_lap" in arrays:
-        vals = {k: arrays[f"lap{i:04d}_{k}"] for k in Lap._fields}
-        laps.append(Lap(*[(v.item() if v.ndim == 0 else v) for v in vals.values()]))
+        vals = {k: arrays[f"lap{i:04d}_{k}"] for k in Lap._fields if f"lap{i:04d}_{k}" in arrays}
+        laps.append(Lap(**{k: (v.item() if v.ndim == 0 else v) for k, v in vals.items()}))
         i += 1
     return jax.tree_util.tree_unflatten(treedef, new), laps

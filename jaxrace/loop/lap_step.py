@@ -6,13 +6,13 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxrace import cmaes, feedback, nurbs, sim, timing
-from jaxrace.constraint_map import ConstraintMap
+from jaxrace import cmaes, feedback, nurbs, sim, timing, tyre_identification
+from jaxrace.constraint_map import ConstraintMap, lateral_scale_at, scale_at, split_map
 from jaxrace.feedback import FeedbackParams
 from jaxrace.grid import Grid
 from jaxrace.optimize import polish_per_stage, polish_stages
-from jaxrace.problem import (RacelineProblem, feedback_params, map_limits, mpc_weights, plant_params,
-                             sim_settings, vehicle_params, wide_dtype)
+from jaxrace.problem import (RacelineProblem, feedback_params, map_limits, mpc_slip, mpc_weights,
+                             plant_params, sim_settings, vehicle_params, wide_dtype)
 from jaxrace.reference import Reference, reference_from_derivatives
 
 
@@ -41,6 +41,11 @@ class LoopState(NamedTuple):
       lap: () int32 laps driven so far; generations: () int32 CMA-ES generations so far.
       seed: () int32, lap l samples CMA-ES with ``PRNGKey(seed + l)``.
       gains: LoopGains.
+      M_perp, V_perp: (NX, NY) the lateral channel of a split map (``[adapt] limit_map =
+        "split"``; M then scales the longitudinal limit alone), else None.
+      mpc_slip_mu: () friction of the MPC's tyre-slip model on the next lap [-]
+        (``sim.mpc_slip_mu`` at first; refit after every lap with ``adapt.identify_slip``,
+        ``jaxrace.tyre_identification``).
     """
 
     theta: jnp.ndarray
@@ -52,6 +57,9 @@ class LoopState(NamedTuple):
     generations: jnp.ndarray
     seed: jnp.ndarray
     gains: LoopGains
+    M_perp: jnp.ndarray | None = None
+    V_perp: jnp.ndarray | None = None
+    mpc_slip_mu: jnp.ndarray | None = None
 
 
 class LapRecord(NamedTuple):
@@ -70,6 +78,7 @@ class LapRecord(NamedTuple):
       path: (J, 2) executed positions [m]; valid: (J,) bool samples driven.
       reference: (K, 2) the planned raceline that was driven [m].
       history: (G,) best cost per warm CMA-ES generation after the lap (NaN once stopped).
+      mpc_slip_mu: friction of the MPC's slip model on this lap (0: a model without slip).
     """
 
     lap: jnp.ndarray
@@ -88,6 +97,7 @@ class LapRecord(NamedTuple):
     valid: jnp.ndarray
     reference: jnp.ndarray
     history: jnp.ndarray
+    mpc_slip_mu: jnp.ndarray
 
 
 # ----------------------------------------------------------------------------- pieces
@@ -107,24 +117,35 @@ def init_state(problem: RacelineProblem, theta, cma_state: cmaes.CMAState,
     on the nominal map (M = 1, V = V0); ``generations``: those of the static phase."""
     wide = wide_dtype()
     cfg = problem.config
+    cmap = problem.cmap
+    if cfg.adapt.limit_map == "split":
+        cmap = split_map(cmap)
+    as_wide = lambda a: None if a is None else jnp.asarray(a, wide)  # noqa: E731
     return LoopState(theta=jnp.asarray(theta, wide),
                      cma=jax.tree_util.tree_map(jnp.asarray, cma_state),
-                     M=jnp.asarray(problem.cmap.M, wide), V=jnp.asarray(problem.cmap.V, wide),
+                     M=as_wide(cmap.M), V=as_wide(cmap.V),
                      progress_scale=jnp.asarray(1.0, wide), lap=jnp.asarray(0, jnp.int32),
                      generations=jnp.asarray(generations, jnp.int32),
                      seed=jnp.asarray(cfg.optimizer.seed if seed is None else seed, jnp.int32),
-                     gains=loop_gains(cfg) if gains is None else gains)
+                     gains=loop_gains(cfg) if gains is None else gains,
+                     M_perp=as_wide(cmap.M_perp), V_perp=as_wide(cmap.V_perp),
+                     mpc_slip_mu=jnp.asarray(cfg.sim.mpc_slip_mu, wide))
 
 
 def state_map(problem: RacelineProblem, state: LoopState) -> ConstraintMap:
-    """The state's constraint map (the problem's grid with the state's M and V)."""
+    """The state's constraint map (the problem's grid with the state's M and V, and its
+    lateral channel if split)."""
     cmap = jax.tree_util.tree_map(lambda a: jnp.asarray(a, state.M.dtype), problem.cmap)
-    return cmap._replace(M=state.M, V=state.V)
+    return cmap._replace(M=state.M, V=state.V, M_perp=state.M_perp, V_perp=state.V_perp)
 
 
 def planning_map(cmap: ConstraintMap, explore) -> ConstraintMap:
-    """The map the planner optimises on: ``M + explore * sqrt(V)`` (optimism where unsure)."""
-    return cmap._replace(M=cmap.M + jnp.maximum(explore, 0.0) * jnp.sqrt(cmap.V))
+    """The map the planner optimises on: ``M + explore * sqrt(V)`` (optimism where unsure),
+    on each channel of a split map."""
+    bonus = lambda M, V: M + jnp.maximum(explore, 0.0) * jnp.sqrt(V)  # noqa: E731
+    if cmap.split:
+        return cmap._replace(M=bonus(cmap.M, cmap.V), M_perp=bonus(cmap.M_perp, cmap.V_perp))
+    return cmap._replace(M=bonus(cmap.M, cmap.V))
 
 
 def reference_of(problem: RacelineProblem, theta, cmap: ConstraintMap) -> Reference:
@@ -137,13 +158,19 @@ def reference_of(problem: RacelineProblem, theta, cmap: ConstraintMap) -> Refere
     return reference_from_derivatives(cs.c, cs.d1, cs.d2, T)
 
 
-def drive(problem: RacelineProblem, ref: Reference, friction: Grid, key=None) -> sim.LapResult:
+def drive(problem: RacelineProblem, ref: Reference, friction: Grid, key=None,
+          slip_mu=None) -> sim.LapResult:
     """Simulate one lap of ``ref`` with a flying start on the simulated car of ``[sim]``
-    (``key``: PRNG key of the sensor noise, default PRNGKey(0))."""
+    (``key``: PRNG key of the sensor noise, default PRNGKey(0); ``slip_mu``: friction of the
+    MPC's slip model, default ``sim.mpc_slip_mu``)."""
     if problem.sim_steps <= 0:
         raise ValueError("drive: the problem has no lap budget; use problem.with_lap_budget(T)")
     dt = ref.xy.dtype
     car = vehicle_params(problem.config)
+    if slip_mu is not None and car.slip_rear > 0:
+        s = problem.config.sim
+        mu = jnp.maximum(jnp.asarray(slip_mu, dt), 1e-3)
+        car = car._replace(slip_front=1.0 / (mu * s.C_Sf), slip_rear=1.0 / (mu * s.C_Sr))
     cast = lambda a: jnp.asarray(a, dt)  # noqa: E731
     return sim.simulate(ref, jax.tree_util.tree_map(cast, friction),
                         jax.tree_util.tree_map(cast, problem.sdf), sim.start_state(ref, car),
@@ -178,7 +205,8 @@ def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: si
 
     ``fb.w_plus`` already includes the progress scale. ``failed`` is True where any
     executed sample got a conservative (negative) modulated error, i.e. it reached
-    ``e_th`` or ended the lap in a crash.
+    ``e_th`` or ended the lap in a crash. A split map updates each channel with its weight
+    of every sample's error (``feedback.channel_weights``).
     """
     a = problem.config.adapt
     dt = ref.xy.dtype
@@ -188,37 +216,68 @@ def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: si
     a_par_max, a_perp_max = map_limits(cmap, ref.xy)
     util = feedback.limit_utilisation(ref.speed, ref.curvature, ref.a_par, a_par_max, a_perp_max,
                                       problem.combined)
+    grip = a.conservative == "grip"
     blamed = feedback.blame(ref.a_par, jnp.asarray(lap.e_hat, dt), lap.i_min, lap.valid, fb,
                             max_region, crashed=lap.crashed, form=a.error_form,
                             utilisation=util if a.gate_by_utilisation else None,
-                            conservative=(_grip_errors(problem, cmap, lap,
-                                                       a_par_max / cmap.a_par_nominal.astype(dt))
-                                          if a.conservative == "grip" else None))
-    extra = None
-    g = problem.geometry
-    if a.spread == "corridor":
-        extra = feedback.corridor_errors(blamed.error, blamed.measured, arc_length_of(problem, ref.xy),
-                                         jnp.asarray(g.node_s, dt), g.node_in_corridor,
-                                         jnp.asarray(g.length, dt), a.radius)
-    upd = feedback.map_update(cmap.M, cmap.V, cmap.origin, cmap.resolution, ref.xy, blamed.error,
-                              blamed.measured, a.radius, fb,
-                              feedback.window_halfwidth(a.radius, a.map_resolution),
-                              extra_negative=extra)
+                            conservative=(_grip_errors(problem, cmap, lap, a_par_max, a_perp_max)
+                                          if grip else None))
     failed = jnp.any(jnp.where(lap.valid, blamed.modulated < 0, False))
-    return Learned(cmap._replace(M=upd.M, V=upd.V), jnp.sum(upd.updated).astype(jnp.int32), failed)
+    s_ref = arc_length_of(problem, ref.xy) if a.spread == "corridor" else None
+    if not cmap.split:
+        upd = _update_channel(problem, cmap.M, cmap.V, cmap, ref, blamed.error, blamed.measured,
+                              s_ref, fb)
+        return Learned(cmap._replace(M=upd.M, V=upd.V), jnp.sum(upd.updated).astype(jnp.int32), failed)
+    shares = feedback.channel_weights(*feedback.limit_shares(
+        ref.speed, ref.curvature, ref.a_par, a_par_max, a_perp_max, problem.combined))
+    new, cells = {}, jnp.zeros(cmap.M.shape, bool)
+    for name, M, V, share, scale in (("par", cmap.M, cmap.V, shares[0], scale_at),
+                                     ("perp", cmap.M_perp, cmap.V_perp, shares[1], lateral_scale_at)):
+        error = jnp.where((blamed.error < 0) & grip, blamed.error * scale(cmap, ref.xy), blamed.error)
+        upd = _update_channel(problem, M, V, cmap, ref, error * share,
+                              blamed.measured & (share > feedback.SHARE_MIN), s_ref, fb)
+        new[name], cells = upd, cells | upd.updated
+    return Learned(cmap._replace(M=new["par"].M, V=new["par"].V, M_perp=new["perp"].M,
+                                 V_perp=new["perp"].V), jnp.sum(cells).astype(jnp.int32), failed)
 
 
-def _grip_errors(problem: RacelineProblem, cmap: ConstraintMap, lap: sim.LapResult, m_ref):
-    """(J,) conservative errors from the grip the car executed (``adapt.conservative = "grip"``);
-    ``m_ref`` (K,): the map's scale factor at the reference samples."""
+def _update_channel(problem: RacelineProblem, M, V, cmap: ConstraintMap, ref: Reference, error,
+                    measured, s_ref, fb: FeedbackParams) -> feedback.MapUpdate:
+    """The Kalman-like update of one channel (M, V) (NX, NY) from per-point errors (K,),
+    spread across the corridor when ``adapt.spread`` says so (``s_ref``: the points' arc length)."""
+    a, g = problem.config.adapt, problem.geometry
+    dt = ref.xy.dtype
+    extra = None
+    if s_ref is not None:
+        extra = feedback.corridor_errors(error, measured, s_ref, jnp.asarray(g.node_s, dt),
+                                         g.node_in_corridor, jnp.asarray(g.length, dt), a.radius)
+    return feedback.map_update(M, V, cmap.origin, cmap.resolution, ref.xy, error, measured,
+                               a.radius, fb, feedback.window_halfwidth(a.radius, a.map_resolution),
+                               extra_negative=extra)
+
+
+def _grip_errors(problem: RacelineProblem, cmap: ConstraintMap, lap: sim.LapResult, a_par_max,
+                 a_perp_max):
+    """(J,) conservative errors from the grip the car executed (``adapt.conservative = "grip"``;
+    ``a_par_max``, ``a_perp_max`` (K,) [m/s^2]: the map's limits at the reference samples).
+
+    Single map: ``feedback.grip_errors`` of the executed grip in units of M. Split map: the
+    same as fractions of each channel's factors, ``(1 - safety) rho - 1`` (at most
+    ``-min_cut``) with rho the share of the limits planned at each sample's closest
+    reference point that the car executed; ``learn`` multiplies them by each channel's M."""
     a, s = problem.config.adapt, problem.config.sim
-    dt = m_ref.dtype
+    dt = a_par_max.dtype
     period = s.dt * s.substeps
     window = max(int(round(a.grip_window / period)), 1)
-    grip = feedback.executed_grip(jnp.asarray(lap.states, dt), lap.valid, period,
-                                  cmap.a_par_nominal.astype(dt), cmap.a_perp_nominal.astype(dt),
+    if cmap.split:
+        lim_par, lim_perp = a_par_max[lap.i_min], a_perp_max[lap.i_min]
+    else:
+        lim_par, lim_perp = cmap.a_par_nominal.astype(dt), cmap.a_perp_nominal.astype(dt)
+    grip = feedback.executed_grip(jnp.asarray(lap.states, dt), lap.valid, period, lim_par, lim_perp,
                                   problem.combined, window)
-    return feedback.grip_errors(grip, m_ref[lap.i_min], a.grip_safety, a.grip_min_cut)
+    m_planned = (jnp.ones_like(grip) if cmap.split
+                 else (a_par_max / cmap.a_par_nominal.astype(dt))[lap.i_min])
+    return feedback.grip_errors(grip, m_planned, a.grip_safety, a.grip_min_cut)
 
 
 def replan(problem: RacelineProblem, theta, cma_state: cmaes.CMAState, plan: ConstraintMap, key):
@@ -243,12 +302,39 @@ def replan(problem: RacelineProblem, theta, cma_state: cmaes.CMAState, plan: Con
     return best, state, history
 
 
+def _slip_on(problem: RacelineProblem) -> bool:
+    """The MPC's model has tyre slip (a dynamic plant with ``sim.mpc_slip_mu > 0``)."""
+    return mpc_slip(problem.config)["slip_rear"] > 0
+
+
+def _next_slip_mu(problem: RacelineProblem, lap: sim.LapResult, slip_mu):
+    """Friction of the MPC's slip model for the next lap: refit to this lap's observed poses
+    (``tyre_identification.identify_mu``) with ``adapt.identify_slip``, else unchanged."""
+    if not (problem.config.adapt.identify_slip and _slip_on(problem)):
+        return slip_mu
+    s = problem.config.sim
+    dt = slip_mu.dtype
+    period = s.dt * s.substeps
+    # the last half second before a crash is the car sliding into the wall, out of control
+    # (large angles, a spin): not the tyre law the MPC's model needs
+    j = jnp.arange(lap.valid.shape[0])
+    cut = max(int(round(tyre_identification.CRASH_CUT / period)), 1)
+    steady = lap.valid & ~(lap.crashed & (j > lap.crash_index - cut))
+    fit = tyre_identification.identify_mu(jnp.asarray(lap.states, dt), steady, period, s.C_Sr,
+                                          9.81, slip_mu)
+    return fit.mu.astype(dt)
+
+
 def _observed_range(cmap: ConstraintMap, V0: float):
-    """(min, max) of M over the cells an update has touched (their V left V0), else of all M."""
-    seen = ~jnp.isclose(cmap.V, V0, rtol=1e-6, atol=0.0)
+    """(min, max) of M over the cells an update has touched (their V left V0), else of all M;
+    over both channels of a split map."""
+    M, V = cmap.M, cmap.V
+    if cmap.split:
+        M, V = jnp.stack([M, cmap.M_perp]), jnp.stack([V, cmap.V_perp])
+    seen = ~jnp.isclose(V, V0, rtol=1e-6, atol=0.0)
     any_seen = jnp.any(seen)
-    lo = jnp.where(any_seen, jnp.min(jnp.where(seen, cmap.M, jnp.inf)), jnp.min(cmap.M))
-    hi = jnp.where(any_seen, jnp.max(jnp.where(seen, cmap.M, -jnp.inf)), jnp.max(cmap.M))
+    lo = jnp.where(any_seen, jnp.min(jnp.where(seen, M, jnp.inf)), jnp.min(M))
+    hi = jnp.where(any_seen, jnp.max(jnp.where(seen, M, -jnp.inf)), jnp.max(M))
     return lo, hi
 
 
@@ -268,7 +354,9 @@ def step(problem: RacelineProblem, state: LoopState, friction: Grid):
     lap_no = state.lap + 1
     cmap = state_map(problem, state)
     ref = reference_of(problem, state.theta, planning_map(cmap, g.explore))
-    lap = drive(problem, ref, friction, jax.random.fold_in(jax.random.PRNGKey(state.seed), lap_no))
+    lap = drive(problem, ref, friction, jax.random.fold_in(jax.random.PRNGKey(state.seed), lap_no),
+                state.mpc_slip_mu)
+    slip_mu = _next_slip_mu(problem, lap, state.mpc_slip_mu)
     fb = g.feedback._replace(w_plus=g.feedback.w_plus * state.progress_scale)
     learned = learn(problem, cmap, ref, lap, fb)
     scale = jnp.where(learned.failed, state.progress_scale * g.failure_backoff, state.progress_scale)
@@ -286,9 +374,11 @@ def step(problem: RacelineProblem, state: LoopState, friction: Grid):
         mean_e_hat=jnp.where(any_valid, jnp.nanmean(e), jnp.nan),
         crashed=lap.crashed, spun=lap.spun, failed=learned.failed, map_min=lo, map_max=hi,
         cells_updated=learned.cells_updated, generations=generations,
-        path=lap.states[:, :2], valid=lap.valid, reference=ref.xy, history=history)
+        path=lap.states[:, :2], valid=lap.valid, reference=ref.xy, history=history,
+        mpc_slip_mu=state.mpc_slip_mu if _slip_on(problem) else jnp.zeros_like(state.mpc_slip_mu))
     new = LoopState(theta=theta, cma=cma, M=learned.cmap.M, V=learned.cmap.V, progress_scale=scale,
-                    lap=lap_no, generations=generations, seed=state.seed, gains=g)
+                    lap=lap_no, generations=generations, seed=state.seed, gains=g,
+                    M_perp=learned.cmap.M_perp, V_perp=learned.cmap.V_perp, mpc_slip_mu=slip_mu)
     return new, record
 
 

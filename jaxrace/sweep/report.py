@@ -20,7 +20,7 @@ import numpy as np
 
 LAP_COLUMNS = ("track", "scenario", "seed", "setting", "lap", "planned_lap_time_s",
                "executed_lap_time_s", "max_e_hat_m", "crashed", "spun", "map_min", "map_max",
-               "oracle_gap_pct")
+               "mpc_slip_mu", "oracle_gap_pct")
 SUMMARY_COLUMNS = ("track", "scenario", "seed", "setting", "laps", "static_lap_s", "best_lap_s",
                    "last_lap_s", "gain_pct", "oracle_lap_s", "oracle_gap_pct", "crashes",
                    "settled_lap")
@@ -74,6 +74,7 @@ def lap_rows(cells, laps: dict, oracles: dict) -> list[dict]:
                          "max_e_hat_m": float(r["max_e_hat"]), "crashed": bool(r["crashed"]),
                          "spun": bool(r.get("spun", False)),
                          "map_min": float(r["map_min"]), "map_max": float(r["map_max"]),
+                         "mpc_slip_mu": float(r.get("mpc_slip_mu", math.nan)),
                          "oracle_gap_pct": gap_pct(float(r["executed_lap_time"]), oracle)})
     return rows
 
@@ -269,7 +270,8 @@ def plot_maps(maps: dict, tracks: dict, scenarios: Sequence[str]):
             if cmap is None:
                 ax.set_axis_off()
                 continue
-            plot_constraint_map(tracks[t], cmap, ax, title=f"{t} / {s}: M")
+            plot_constraint_map(tracks[t], cmap, ax, title=f"{t} / {s}: "
+                                f"{'M_perp' if getattr(cmap, 'M_perp', None) is not None else 'M'}")
             if ax.get_legend() is not None:
                 ax.get_legend().remove()
     fig.tight_layout()

@@ -297,8 +297,10 @@ class _Driver(ResumeMixin):
                 first[key] = True
                 path = self.run.file(f"{c.folder(self.with_setting)}/constraint_map.npz")
                 with np.load(path, allow_pickle=False) as z:
+                    lateral = {k: z[k] for k in ("M_perp", "V_perp") if k in z.files}
                     out[key] = ConstraintMap(z["M"], z["V"], z["origin"], z["resolution"],
-                                             np.asarray(cfg.a_par), np.asarray(cfg.a_perp))
+                                             np.asarray(cfg.a_par), np.asarray(cfg.a_perp),
+                                             **lateral)
         return out
 
     def figures(self, rows: list) -> None:
