@@ -147,6 +147,12 @@ class AdaptConfig:
         (``sim.mpc_slip_mu`` is its first value) to the poses the car was seen at
         (``jaxrace.tyre_identification``; dynamic plants only). The planner is still told
         nothing: the fit reads the car's own observed slip, as a real car's would.
+      friction_cap: after a lap whose tyres were identified, no cell of the map grants
+        more than the friction circle ``mu g`` of the identified mu (``loop.cap_to_friction``).
+        At uniform mu 0.6 the blame lowers only the corner that failed and the next lap
+        fails at the next one: f1_aut crashed 5 times in 15 laps without the cap, once with
+        it (kidney 9 and 4); it costs speed there (1.7 % -> 6.5 % above the OCP) and nothing
+        at high grip or with the two patches.
       conservative: size of the update where the car failed: "slide" (the paper's
         ``w_minus * e_hat``, saturating at e_max) or "grip" (``feedback.grip_errors``: the cell
         moves toward the grip the car executed in the last ``grip_window`` seconds before it
@@ -178,6 +184,7 @@ class AdaptConfig:
     explore: float = 0.0
     limit_map: str = "single"
     identify_slip: bool = True
+    friction_cap: bool = True
     conservative: str = "slide"
     grip_window: float = 0.5
     grip_safety: float = 0.05

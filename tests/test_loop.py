@@ -237,3 +237,37 @@ def test_the_loop_fits_the_mpc_tyres_to_the_lap_it_drove(setup, mu):
     new, laps = loop.run(problem, state, friction(track, mu), 1)
     assert laps[0].mpc_slip_mu == pytest.approx(config.sim.mpc_slip_mu)
     assert float(new.mpc_slip_mu) == pytest.approx(mu, rel=0.05)
+
+
+@pytest.mark.parametrize("limits,split", [("ellipse", False), ("box", False), ("ellipse", True)])
+def test_friction_cap_puts_every_cell_inside_the_identified_friction_circle(setup, limits, split):
+    """``adapt.friction_cap``: after a fitted lap every cell's limit set (ellipse or box,
+    sampled on its boundary) lies inside the circle mu g, cells already inside keep their
+    M; without a fit nothing changes."""
+    from jaxrace.constraint_map import split_map
+    track, config, problem, state = setup
+    cfg = dataclasses.replace(config, vehicle=dataclasses.replace(config.vehicle, limits=limits),
+                              adapt=dataclasses.replace(config.adapt, friction_cap=True))
+    p = dataclasses.replace(problem, config=cfg)
+    cmap = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), p.cmap)
+    cmap = split_map(cmap) if split else cmap
+    rng = np.random.default_rng(0)
+    M = jnp.asarray(rng.uniform(0.3, 2.0, cmap.M.shape))
+    cmap = cmap._replace(M=M, M_perp=jnp.asarray(rng.uniform(0.3, 2.0, cmap.M.shape)) if split else None)
+    mu = jnp.asarray(0.6)
+    capped = loop.cap_to_friction(p, cmap, mu, jnp.asarray(True))
+    A, B = float(cmap.a_par_nominal), float(cmap.a_perp_nominal)
+    m_par = np.asarray(capped.M)
+    m_perp = np.asarray(capped.M_perp) if split else m_par
+    if limits == "box":
+        reach = np.hypot(m_par * A, m_perp * B)                      # the box's corner
+    else:
+        phi = np.linspace(0, np.pi / 2, 721)[:, None, None]
+        reach = np.max(np.hypot(m_par * A * np.cos(phi), m_perp * B * np.sin(phi)), axis=0)
+    assert reach.max() <= 0.6 * 9.81 * (1 + 1e-12)
+    assert reach.max() >= 0.6 * 9.81 * (1 - 1e-9)                     # the cap is the circle
+    inside = np.asarray(M) * (np.hypot(A, B) if limits == "box" else max(A, B)) < 0.6 * 9.81
+    if not split:
+        np.testing.assert_array_equal(m_par[inside], np.asarray(M)[inside])
+    same = loop.cap_to_friction(p, cmap, mu, jnp.asarray(False))
+    np.testing.assert_array_equal(np.asarray(same.M), np.asarray(cmap.M))

@@ -4,10 +4,13 @@
 
 1. **drive**: the best raceline becomes a ``Reference`` (uniform in u = t/T) on the
    planning map, and the simulator drives it with the MPC on the friction field the
-   planner never sees (``jaxrace.sim.simulate``);
+   planner never sees (``jaxrace.sim.simulate``); the MPC's tyre model has the friction
+   identified on the lap before (``jaxrace.tyre_identification``, ``adapt.identify_slip``);
 2. **learn**: ``feedback.blame`` + ``feedback.map_update`` turn the tracking errors into
-   a new constraint map; after a lap that failed anywhere (a conservative error) the
-   progressive gain is multiplied by ``failure_backoff``;
+   a new constraint map (one channel, or two for ``adapt.limit_map = "split"``); after a
+   lap that failed anywhere (a conservative error) the progressive gain is multiplied by
+   ``failure_backoff``; with ``adapt.friction_cap`` no cell grants more than the identified
+   tyres' friction circle (``cap_to_friction``);
 3. **replan**: CMA-ES continues *warm* on the new map (same mean, covariance and step
    size), followed by the gradient polish.
 
@@ -20,6 +23,6 @@ plots) and stops on request.
 from jaxrace.loop.host import (AdaptResult, Lap, adapt, final_raceline, lap_line, run,  # noqa: F401
                                state_arrays, state_from_arrays, summary, to_host, unbatch)
 from jaxrace.loop.lap_step import (LapRecord, Learned, LoopGains, LoopState, _observed_range,  # noqa: F401
-                                   arc_length_of, batch_step, drive, init_state, learn,
+                                   arc_length_of, batch_step, cap_to_friction, drive, init_state, learn,
                                    loop_gains, planning_map, reference_of, replan, state_map,
                                    step, step_jit)

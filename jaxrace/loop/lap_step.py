@@ -308,10 +308,11 @@ def _slip_on(problem: RacelineProblem) -> bool:
 
 
 def _next_slip_mu(problem: RacelineProblem, lap: sim.LapResult, slip_mu):
-    """Friction of the MPC's slip model for the next lap: refit to this lap's observed poses
-    (``tyre_identification.identify_mu``) with ``adapt.identify_slip``, else unchanged."""
+    """(mu, fitted): friction of the MPC's slip model for the next lap, refit to this lap's
+    observed poses (``tyre_identification.identify_mu``) with ``adapt.identify_slip``, else
+    unchanged; whether this lap gave a fit."""
     if not (problem.config.adapt.identify_slip and _slip_on(problem)):
-        return slip_mu
+        return slip_mu, jnp.asarray(False)
     s = problem.config.sim
     dt = slip_mu.dtype
     period = s.dt * s.substeps
@@ -322,7 +323,30 @@ def _next_slip_mu(problem: RacelineProblem, lap: sim.LapResult, slip_mu):
     steady = lap.valid & ~(lap.crashed & (j > lap.crash_index - cut))
     fit = tyre_identification.identify_mu(jnp.asarray(lap.states, dt), steady, period, s.C_Sr,
                                           9.81, slip_mu)
-    return fit.mu.astype(dt)
+    return fit.mu.astype(dt), fit.fitted
+
+
+def cap_to_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted) -> ConstraintMap:
+    """The map with no limit beyond the friction circle ``mu g`` of the identified tyres
+    (``adapt.friction_cap``; ``fitted``: only after a lap that gave a fit).
+
+    The ellipse ``(a_par / M A)^2 + (a_perp / M B)^2 <= 1`` lies inside the circle of radius
+    ``mu g`` iff ``M max(A, B) <= mu g`` (the box's corner: ``M sqrt(A^2 + B^2) <= mu g``); a
+    split map caps each channel by its own semi-axis. Why: under uniform low grip every
+    corner of the static plan is beyond the tyres, and the blame lowers only the one that
+    failed; the next lap then fails at the next corner, and so on. The cap lowers all of them
+    after the first failure, from what the car measured of its own tyres (the friction is
+    still never told)."""
+    if not (problem.config.adapt.friction_cap and problem.config.adapt.identify_slip
+            and _slip_on(problem)):
+        return cmap
+    A, B = cmap.a_par_nominal.astype(mu.dtype), cmap.a_perp_nominal.astype(mu.dtype)
+    grip = mu * 9.81
+    if cmap.split:
+        return cmap._replace(M=jnp.where(fitted, jnp.minimum(cmap.M, grip / A), cmap.M),
+                             M_perp=jnp.where(fitted, jnp.minimum(cmap.M_perp, grip / B), cmap.M_perp))
+    reach = jnp.maximum(A, B) if problem.combined else jnp.sqrt(A * A + B * B)
+    return cmap._replace(M=jnp.where(fitted, jnp.minimum(cmap.M, grip / reach), cmap.M))
 
 
 def _observed_range(cmap: ConstraintMap, V0: float):
@@ -356,9 +380,10 @@ def step(problem: RacelineProblem, state: LoopState, friction: Grid):
     ref = reference_of(problem, state.theta, planning_map(cmap, g.explore))
     lap = drive(problem, ref, friction, jax.random.fold_in(jax.random.PRNGKey(state.seed), lap_no),
                 state.mpc_slip_mu)
-    slip_mu = _next_slip_mu(problem, lap, state.mpc_slip_mu)
+    slip_mu, fitted = _next_slip_mu(problem, lap, state.mpc_slip_mu)
     fb = g.feedback._replace(w_plus=g.feedback.w_plus * state.progress_scale)
     learned = learn(problem, cmap, ref, lap, fb)
+    learned = learned._replace(cmap=cap_to_friction(problem, learned.cmap, slip_mu, fitted))
     scale = jnp.where(learned.failed, state.progress_scale * g.failure_backoff, state.progress_scale)
     key = jax.random.fold_in(jax.random.PRNGKey(state.seed + lap_no), 0)
     theta, cma, history = replan(problem, state.theta, state.cma,
