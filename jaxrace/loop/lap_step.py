@@ -228,14 +228,15 @@ def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: si
         upd = _update_channel(problem, cmap.M, cmap.V, cmap, ref, blamed.error, blamed.measured,
                               s_ref, fb)
         return Learned(cmap._replace(M=upd.M, V=upd.V), jnp.sum(upd.updated).astype(jnp.int32), failed)
-    shares = feedback.channel_weights(*feedback.limit_shares(
+    weights = feedback.channel_weights(*feedback.limit_shares(
         ref.speed, ref.curvature, ref.a_par, a_par_max, a_perp_max, problem.combined))
     new, cells = {}, jnp.zeros(cmap.M.shape, bool)
-    for name, M, V, share, scale in (("par", cmap.M, cmap.V, shares[0], scale_at),
-                                     ("perp", cmap.M_perp, cmap.V_perp, shares[1], lateral_scale_at)):
-        error = jnp.where((blamed.error < 0) & grip, blamed.error * scale(cmap, ref.xy), blamed.error)
-        upd = _update_channel(problem, M, V, cmap, ref, error * share,
-                              blamed.measured & (share > feedback.SHARE_MIN), s_ref, fb)
+    for name, M, V, weight, lookup in (("par", cmap.M, cmap.V, weights[0], scale_at),
+                                       ("perp", cmap.M_perp, cmap.V_perp, weights[1], lateral_scale_at)):
+        # "grip" conservative errors are fractions of the channel's own factor (_grip_errors)
+        error = jnp.where((blamed.error < 0) & grip, blamed.error * lookup(cmap, ref.xy), blamed.error)
+        upd = _update_channel(problem, M, V, cmap, ref, error * weight,
+                              blamed.measured & (weight > feedback.SHARE_MIN), s_ref, fb)
         new[name], cells = upd, cells | upd.updated
     return Learned(cmap._replace(M=new["par"].M, V=new["par"].V, M_perp=new["perp"].M,
                                  V_perp=new["perp"].V), jnp.sum(cells).astype(jnp.int32), failed)
