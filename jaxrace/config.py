@@ -139,6 +139,8 @@ def _validate_vehicle_adapt(config: Config, source: str) -> None:
         raise ConfigError(f"{source}: [adapt] limits must be 'ellipse', 'box' or 'vehicle', got {ad.limits!r}")
     if not 0.0 < ad.failure_backoff <= 1.0:
         raise ConfigError(f"{source}: [adapt] failure_backoff must be in (0, 1], got {ad.failure_backoff}")
+    if ad.error_point not in ("rear", "footprint"):
+        raise ConfigError(f"{source}: [adapt] error_point must be 'rear' or 'footprint', got {ad.error_point!r}")
     if ad.limit_map not in ("single", "split"):
         raise ConfigError(f"{source}: [adapt] limit_map must be 'single' or 'split', got {ad.limit_map!r}")
     if ad.conservative not in ("slide", "grip"):

@@ -153,6 +153,9 @@ class AdaptConfig:
         fails at the next one: f1_aut crashed 5 times in 15 laps without the cap, once with
         it (kidney 9 and 4); it costs speed there (1.7 % -> 6.5 % above the OCP) and nothing
         at high grip or with the two patches.
+      error_point: the tracking error the feedback reads: "rear" (the paper's ``e_hat``, the
+        rear axle's distance from the reference) or "footprint" (how far the car's
+        rectangle reaches beyond its band around the reference, ``feedback.footprint_error``).
       conservative: size of the update where the car failed: "slide" (the paper's
         ``w_minus * e_hat``, saturating at e_max) or "grip" (``feedback.grip_errors``: the cell
         moves toward the grip the car executed in the last ``grip_window`` seconds before it
@@ -185,6 +188,7 @@ class AdaptConfig:
     limit_map: str = "single"
     identify_slip: bool = True
     friction_cap: bool = True
+    error_point: str = "rear"
     conservative: str = "slide"
     grip_window: float = 0.5
     grip_safety: float = 0.05

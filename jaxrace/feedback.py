@@ -204,6 +204,33 @@ def blame(ref_a_par, e_hat, i_min, valid, params: FeedbackParams, max_region: in
     return BlameResult(jnp.where(measured, error, 0.0), measured, i_tr, e)
 
 
+def footprint_error(states, e_hat, ref_xy, ref_heading, i_min, lr, length, width):
+    """(J,) tracking error of the car's footprint: how far its rectangle (``length`` x
+    ``width`` [m], centred ``lr`` [m] ahead of the rear axle) reaches beyond the band of
+    half-width ``width / 2`` around the reference, at least ``e_hat``.
+
+    For a car aligned with the reference this is its lateral offset, ``e_hat``; yawed by
+    ``dpsi`` against it, the nose adds about ``(lr + length / 2) sin dpsi``. A dynamic car
+    corners with its rear axle slipping (0.16 rad at a_y 5 m/s^2 on mu 0.6): its nose then
+    points 0.07 m inside the line, and at an apex planned at the margin the front corner
+    touches the wall while the rear axle, which ``e_hat`` measures, is on the line.
+
+    Args: states (J, 5) [x_rear, y_rear, psi, delta, v]; e_hat (J,) [m]; ref_xy (K, 2),
+    ref_heading (K,) the reference; i_min (J,) closest reference samples.
+    """
+    psi = states[:, 2]
+    fwd = jnp.stack([jnp.cos(psi), jnp.sin(psi)], axis=-1)
+    left = jnp.stack([-jnp.sin(psi), jnp.cos(psi)], axis=-1)
+    centre = states[:, :2] + lr * fwd
+    signs = jnp.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]], states.dtype)
+    corners = (centre[:, None, :] + signs[None, :, 0:1] * 0.5 * length * fwd[:, None, :]
+               + signs[None, :, 1:2] * 0.5 * width * left[:, None, :])          # (J, 4, 2)
+    h = ref_heading[i_min]
+    normal = jnp.stack([-jnp.sin(h), jnp.cos(h)], axis=-1)                      # (J, 2)
+    lateral = jnp.sum((corners - ref_xy[i_min][:, None, :]) * normal[:, None, :], axis=-1)
+    return jnp.maximum(jnp.max(jnp.abs(lateral), axis=-1) - 0.5 * width, e_hat)
+
+
 def limit_utilisation(speed, curvature, a_par, a_par_max, a_perp_max, combined: bool = False):
     """(K,) share of the acceleration limits a reference uses per sample:
     ``max(|a_par| / a_par_max, v^2 |kappa| / a_perp_max)`` (1 where a limit binds), or

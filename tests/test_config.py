@@ -37,6 +37,7 @@ def test_yaml_and_overrides(tmp_path):
     ("adapt", "e_max", 0.05, "e_max must be >= e_th"),
     ("adapt", "spread", "disc", "spread must be"),
     ("adapt", "limit_map", "both", "limit_map must be 'single' or 'split'"),
+    ("adapt", "error_point", "cog", "error_point must be 'rear' or 'footprint'"),
     ("adapt", "identify_slip", "yes", "identify_slip"),
     ("vehicle", "margin", float("nan"), "must be finite"),
 ])

@@ -275,3 +275,26 @@ def test_blame_uses_the_given_conservative_errors_where_samples_fail():
     assert float(res.modulated[8]) == -0.25                    # the failing sample
     assert float(ref.modulated[8]) == pytest.approx(params.w_minus * 0.2)
     np.testing.assert_array_equal(np.asarray(res.modulated[:8]), np.asarray(ref.modulated[:8]))
+
+
+def test_footprint_error_of_an_aligned_and_a_yawed_car():
+    """``footprint_error`` on a straight reference along x: an aligned car at lateral offset e
+    gives e; a car yawed by dpsi gives the farthest corner's |y| less half the width, the
+    corners placed by a rotation matrix about the rear axle (length 0.58, width 0.31, lr 0.17)."""
+    K = 50
+    ref_xy = jnp.stack([jnp.linspace(-5.0, 5.0, K), jnp.zeros(K)], axis=-1)
+    heading = jnp.zeros(K)
+    L, W, lr = 0.58, 0.31, 0.17
+    cases = [(0.05, 0.0), (-0.08, 0.0), (0.0, 0.16), (0.03, -0.3)]
+    states = jnp.asarray([[0.0, e, dpsi, 0.0, 3.0] for e, dpsi in cases])
+    e_hat = jnp.abs(states[:, 1])
+    i_min = jnp.full(len(cases), K // 2)
+    got = np.asarray(fb.footprint_error(states, e_hat, ref_xy, heading, i_min, lr, L, W))
+    for (e, dpsi), g in zip(cases, got):
+        R = np.array([[np.cos(dpsi), -np.sin(dpsi)], [np.sin(dpsi), np.cos(dpsi)]])
+        local = np.array([[lr + sx * L / 2, sy * W / 2] for sx in (1, -1) for sy in (1, -1)])
+        ys = (local @ R.T)[:, 1] + e
+        expected = max(np.max(np.abs(ys)) - W / 2, abs(e))
+        assert g == pytest.approx(expected, abs=1e-12)
+    assert got[0] == pytest.approx(0.05) and got[1] == pytest.approx(0.08)
+    assert got[2] == pytest.approx((lr + L / 2) * np.sin(0.16) + W / 2 * np.cos(0.16) - W / 2)

@@ -217,7 +217,12 @@ def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: si
     util = feedback.limit_utilisation(ref.speed, ref.curvature, ref.a_par, a_par_max, a_perp_max,
                                       problem.combined)
     grip = a.conservative == "grip"
-    blamed = feedback.blame(ref.a_par, jnp.asarray(lap.e_hat, dt), lap.i_min, lap.valid, fb,
+    e_hat = jnp.asarray(lap.e_hat, dt)
+    if a.error_point == "footprint":
+        s = problem.config.sim
+        e_hat = feedback.footprint_error(jnp.asarray(lap.states, dt), e_hat, ref.xy, ref.heading,
+                                         lap.i_min, s.lr, s.length, s.width)
+    blamed = feedback.blame(ref.a_par, e_hat, lap.i_min, lap.valid, fb,
                             max_region, crashed=lap.crashed, form=a.error_form,
                             utilisation=util if a.gate_by_utilisation else None,
                             conservative=(_grip_errors(problem, cmap, lap, a_par_max, a_perp_max)
