@@ -95,7 +95,14 @@ def mpc_slip(config: Config) -> dict:
     s = config.sim
     if s.plant == "kinematic" or s.mpc_slip_mu <= 0:
         return {"slip_front": 0.0, "slip_rear": 0.0}
-    return {"slip_front": 1.0 / (s.mpc_slip_mu * s.C_Sf), "slip_rear": 1.0 / (s.mpc_slip_mu * s.C_Sr)}
+    return slip_at(config, s.mpc_slip_mu)
+
+
+def slip_at(config: Config, mu) -> dict:
+    """The steady slip ``1 / (mu C_S)`` per axle of [sim]'s tyres at friction ``mu`` (a float
+    or a traced array: the loop's identified friction, ``tyre_identification``)."""
+    s = config.sim
+    return {"slip_front": 1.0 / (mu * s.C_Sf), "slip_rear": 1.0 / (mu * s.C_Sr)}
 
 
 def plant_params(config: Config) -> PlantParams:

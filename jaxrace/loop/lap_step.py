@@ -12,7 +12,7 @@ from jaxrace.feedback import FeedbackParams
 from jaxrace.grid import Grid
 from jaxrace.optimize import polish_per_stage, polish_stages
 from jaxrace.problem import (RacelineProblem, feedback_params, map_limits, mpc_slip, mpc_weights,
-                             plant_params, sim_settings, vehicle_params, wide_dtype)
+                             plant_params, sim_settings, slip_at, vehicle_params, wide_dtype)
 from jaxrace.reference import Reference, reference_from_derivatives
 
 
@@ -168,9 +168,7 @@ def drive(problem: RacelineProblem, ref: Reference, friction: Grid, key=None,
     dt = ref.xy.dtype
     car = vehicle_params(problem.config)
     if slip_mu is not None and car.slip_rear > 0:
-        s = problem.config.sim
-        mu = jnp.maximum(jnp.asarray(slip_mu, dt), 1e-3)
-        car = car._replace(slip_front=1.0 / (mu * s.C_Sf), slip_rear=1.0 / (mu * s.C_Sr))
+        car = car._replace(**slip_at(problem.config, jnp.maximum(jnp.asarray(slip_mu, dt), 1e-3)))
     cast = lambda a: jnp.asarray(a, dt)  # noqa: E731
     return sim.simulate(ref, jax.tree_util.tree_map(cast, friction),
                         jax.tree_util.tree_map(cast, problem.sdf), sim.start_state(ref, car),
