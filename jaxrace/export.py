@@ -141,7 +141,7 @@ def _learnt(result) -> bool:
     cmap = result.constraint_map
     if cmap is None:
         return False
-    channels = [cmap.M] + ([cmap.M_perp] if getattr(cmap, "M_perp", None) is not None else [])
+    channels = [cmap.M] + ([cmap.M_perp] if cmap.split else [])
     return not all(np.allclose(np.asarray(m), 1.0) for m in channels)
 
 
@@ -151,7 +151,7 @@ def write_constraint_map(cmap, out_dir) -> Path:
     path = Path(out_dir) / "constraint_map.npz"
     tmp = path.with_name(path.name + ".tmp.npz")
     lateral = {}
-    if getattr(cmap, "M_perp", None) is not None:
+    if cmap.split:
         lateral = {"M_perp": np.asarray(cmap.M_perp), "V_perp": np.asarray(cmap.V_perp)}
     np.savez(tmp, M=np.asarray(cmap.M), V=np.asarray(cmap.V), origin=np.asarray(cmap.origin),
              resolution=np.asarray(cmap.resolution), **lateral)

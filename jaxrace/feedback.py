@@ -48,6 +48,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxrace.config import AdaptConfig as _A  # every default below is written once, there
+from jaxrace.tyre_identification import observed_motion
 
 
 class FeedbackParams(NamedTuple):
@@ -295,17 +296,11 @@ def executed_grip(states, valid, period, a_par_nominal, a_perp_nominal, combined
     scale factor M, rho is the grip the car really had while it was failing: a tyre that
     saturates caps the executed accelerations at what the road gives.
     """
-    v, th = states[:, 4], states[:, 2]
-    dv = (jnp.roll(v, -1) - jnp.roll(v, 1)) / (2.0 * period)
-    dth = jnp.roll(th, -1) - jnp.roll(th, 1)
-    dth = (dth + jnp.pi) % (2.0 * jnp.pi) - jnp.pi
-    a_perp = v * dth / (2.0 * period)
-    inner = valid & jnp.roll(valid, 1) & jnp.roll(valid, -1)
-    inner = inner.at[0].set(False).at[-1].set(False)     # no wrap-around across the lap's ends
-    r_par = jnp.abs(dv) / a_par_nominal
-    r_perp = jnp.abs(a_perp) / a_perp_nominal
+    m = observed_motion(states, valid, period)
+    r_par = jnp.abs(m.v_dot) / a_par_nominal
+    r_perp = jnp.abs(states[:, 4] * m.psi_dot) / a_perp_nominal
     rho = jnp.sqrt(r_par * r_par + r_perp * r_perp) if combined else jnp.maximum(r_par, r_perp)
-    rho = jnp.where(inner, rho, 0.0)
+    rho = jnp.where(m.inner, rho, 0.0)
     # trailing max: pad window - 1 zeros in front, then a sliding max of width window
     padded = jnp.concatenate([jnp.zeros(window - 1, rho.dtype), rho])
     return jax.lax.reduce_window(padded, jnp.array(0.0, rho.dtype), jax.lax.max, (window,), (1,),

@@ -233,9 +233,11 @@ def plot_constraint_map(track, cmap, ax=None, *, title=None, vmin=0.0, vmax=2.0,
     since corners show in it)."""
     from matplotlib.colors import TwoSlopeNorm
 
-    split = getattr(cmap, "M_perp", None) is not None
-    channel = channel or ("M_perp" if split else "M")
-    what = {"M": "M (longitudinal)" if split else "M", "M_perp": "M_perp (lateral)"}[channel]
+    channel = channel or ("M_perp" if cmap.split else "M")
+    what, label = {("M", False): ("M", "M: scale of the acceleration limits"),
+                   ("M", True): ("M (longitudinal)", "M: scale of the longitudinal limit"),
+                   ("M_perp", True): ("M_perp (lateral)", "M_perp: scale of the lateral limit")}[
+        (channel, cmap.split)]
     ax = plot_track(track, ax, title=title or f"{track.name}: constraint map {what}")
     M = np.asarray(getattr(cmap, channel))
     xs, ys = cmap.node_xy()
@@ -244,10 +246,7 @@ def plot_constraint_map(track, cmap, ax=None, *, title=None, vmin=0.0, vmax=2.0,
                         vmax=max(vmax, float(M.max()) + 1e-6))
     im = ax.imshow(M.T, origin="lower", cmap="bwr", norm=norm, alpha=0.55,
                    extent=(xs[0] - r / 2, xs[-1] + r / 2, ys[0] - r / 2, ys[-1] + r / 2), zorder=1)
-    ax.figure.colorbar(im, ax=ax, shrink=0.7,
-                       label=f"{what}: scale of the {'lateral ' if channel == 'M_perp' else ''}"
-                             f"{'longitudinal ' if split and channel == 'M' else ''}acceleration limit"
-                             f"{'' if split else 's'}")
+    ax.figure.colorbar(im, ax=ax, shrink=0.7, label=label)
     return ax
 
 

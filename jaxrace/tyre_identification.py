@@ -55,25 +55,48 @@ class SlipFit(NamedTuple):
     samples: jnp.ndarray
 
 
+class ObservedMotion(NamedTuple):
+    """Rates of the observed states by central differences at controller rate, each (J,).
+
+    Attributes:
+      vx, vy: rear-axle velocity [m/s]; psi_dot: yaw rate [rad/s] (heading wrapped);
+      v_dot: longitudinal acceleration [m/s^2]; inner: samples whose two neighbours are
+      valid too (never the lap's first or last: no wrap across its ends).
+    """
+
+    vx: jnp.ndarray
+    vy: jnp.ndarray
+    psi_dot: jnp.ndarray
+    v_dot: jnp.ndarray
+    inner: jnp.ndarray
+
+
+def observed_motion(states, valid, period) -> ObservedMotion:
+    """``ObservedMotion`` of states (J, 5) [x_rear, y_rear, psi, delta, v] (valid (J,) bool,
+    period () [s] between samples); also read by ``feedback.executed_grip``."""
+    def rate(a):
+        return (jnp.roll(a, -1) - jnp.roll(a, 1)) / (2.0 * period)
+
+    dpsi = jnp.roll(states[:, 2], -1) - jnp.roll(states[:, 2], 1)
+    dpsi = (dpsi + jnp.pi) % (2.0 * jnp.pi) - jnp.pi
+    inner = valid & jnp.roll(valid, 1) & jnp.roll(valid, -1)
+    inner = inner.at[0].set(False).at[-1].set(False)
+    return ObservedMotion(rate(states[:, 0]), rate(states[:, 1]), dpsi / (2.0 * period),
+                          rate(states[:, 4]), inner)
+
+
 def rear_axle_slip(states, valid, period):
     """(alpha_r, a_y, inner) (J,) each: rear slip angle [rad], lateral acceleration [m/s^2]
-    and the samples whose two neighbours are valid too (central differences).
+    and the samples whose two neighbours are valid too (``observed_motion``).
 
     Args:
       states: (J, 5) observed states [x_rear, y_rear, psi, delta, v] at controller rate.
       valid: (J,) bool samples driven; period: () controller period [s].
     """
-    x, y, psi, v = states[:, 0], states[:, 1], states[:, 2], states[:, 4]
-    vx = (jnp.roll(x, -1) - jnp.roll(x, 1)) / (2.0 * period)
-    vy = (jnp.roll(y, -1) - jnp.roll(y, 1)) / (2.0 * period)
-    dpsi = jnp.roll(psi, -1) - jnp.roll(psi, 1)
-    dpsi = (dpsi + jnp.pi) % (2.0 * jnp.pi) - jnp.pi
-    v_lat = -jnp.sin(psi) * vx + jnp.cos(psi) * vy            # left of the heading
-    alpha_r = -v_lat / jnp.maximum(v, V_MIN)
-    a_y = v * dpsi / (2.0 * period)
-    inner = valid & jnp.roll(valid, 1) & jnp.roll(valid, -1)
-    inner = inner.at[0].set(False).at[-1].set(False)          # no wrap across the lap's ends
-    return alpha_r, a_y, inner
+    m = observed_motion(states, valid, period)
+    psi, v = states[:, 2], states[:, 4]
+    v_lat = -jnp.sin(psi) * m.vx + jnp.cos(psi) * m.vy        # left of the heading
+    return -v_lat / jnp.maximum(v, V_MIN), v * m.psi_dot, m.inner
 
 
 def identify_mu(states, valid, period, C_Sr, g, mu_prev) -> SlipFit:

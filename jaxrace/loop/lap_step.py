@@ -14,6 +14,7 @@ from jaxrace.optimize import polish_per_stage, polish_stages
 from jaxrace.problem import (RacelineProblem, feedback_params, map_limits, mpc_slip, mpc_weights,
                              plant_params, sim_settings, slip_at, vehicle_params, wide_dtype)
 from jaxrace.reference import Reference, reference_from_derivatives
+from jaxrace.vehicle import G
 
 
 class LoopGains(NamedTuple):
@@ -326,7 +327,7 @@ def _next_slip_mu(problem: RacelineProblem, lap: sim.LapResult, slip_mu):
     cut = max(int(round(tyre_identification.CRASH_CUT / period)), 1)
     steady = lap.valid & ~(lap.crashed & (j > lap.crash_index - cut))
     fit = tyre_identification.identify_mu(jnp.asarray(lap.states, dt), steady, period, s.C_Sr,
-                                          9.81, slip_mu)
+                                          G, slip_mu)
     return fit.mu.astype(dt), fit.fitted
 
 
@@ -345,7 +346,7 @@ def cap_to_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted) -
             and _slip_on(problem)):
         return cmap
     A, B = cmap.a_par_nominal.astype(mu.dtype), cmap.a_perp_nominal.astype(mu.dtype)
-    grip = mu * 9.81
+    grip = mu * G
     if cmap.split:
         return cmap._replace(M=jnp.where(fitted, jnp.minimum(cmap.M, grip / A), cmap.M),
                              M_perp=jnp.where(fitted, jnp.minimum(cmap.M_perp, grip / B), cmap.M_perp))

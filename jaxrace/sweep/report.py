@@ -270,8 +270,7 @@ def plot_maps(maps: dict, tracks: dict, scenarios: Sequence[str]):
             if cmap is None:
                 ax.set_axis_off()
                 continue
-            plot_constraint_map(tracks[t], cmap, ax, title=f"{t} / {s}: "
-                                f"{'M_perp' if getattr(cmap, 'M_perp', None) is not None else 'M'}")
+            plot_constraint_map(tracks[t], cmap, ax, title=f"{t} / {s}: {'M_perp' if cmap.split else 'M'}")
             if ax.get_legend() is not None:
                 ax.get_legend().remove()
     fig.tight_layout()
