@@ -56,9 +56,35 @@ def interleaved(contenders, rounds):
     return best
 
 
-def jaxrace_run(n, lam, gens, block):
+def jaxrace_run(n, lam, gens, block, **overrides):
     x0 = np.ones(n)
-    return lambda: C.run(sphere, x0, 0.3, popsize=lam, generations=gens, block=block, stop=OFF)
+    return lambda: C.run(sphere, x0, 0.3, popsize=lam, generations=gens, block=block, stop=OFF,
+                         params_overrides=overrides or None)
+
+
+def lazy_update_rows(reps: int, quick: bool) -> list:
+    """The update at the dimensions of long tracks (175 and 300 control points: n = 700,
+    1200) with the tutorial's lazy eigen-decomposition against one every generation
+    (``eigen_gap = 0``), and pycma (which has the same lazy rule) in the same process."""
+    rows = []
+    for n in ((700,) if quick else (700, 1200)):
+        lam, g, g_ref = 64, 20, 10
+        gap = float(C.default_params(n, lam).eigen_gap)
+        compile_time(jaxrace_run(n, lam, g, g))
+        compile_time(jaxrace_run(n, lam, g, g, eigen_gap=0.0))
+        best = interleaved(dict(lazy=jaxrace_run(n, lam, g, g),
+                                every=jaxrace_run(n, lam, g, g, eigen_gap=0.0),
+                                pycma=pycma_loop(n, lam, g_ref)), reps)
+        row = dict(n=n, popsize=lam, eigen_gap_evaluations=gap,
+                   decompose_every_generations=int(gap // lam) + 1,
+                   lazy_ms_per_gen=best["lazy"] / g * 1e3, every_ms_per_gen=best["every"] / g * 1e3,
+                   pycma_ms_per_gen=best["pycma"] / g_ref * 1e3)
+        rows.append(row)
+        print(f"n={n:5d} lambda={lam} | lazy update (eigh every {row['decompose_every_generations']} "
+              f"generations) {row['lazy_ms_per_gen']:7.1f} ms/gen | eigh every generation "
+              f"{row['every_ms_per_gen']:7.1f} ms/gen | pycma {row['pycma_ms_per_gen']:7.1f} ms/gen",
+              flush=True)
+    return rows
 
 
 def jaxrace_ask_tell(n, lam, gens):
@@ -198,6 +224,7 @@ def main():
               f"pycma {t_pycma * 1e3:6.3f} ms/gen | cmaes {t_cmaes * 1e3:6.3f} ms/gen | "
               f"x{t_pycma / t_run:.1f} vs pycma | batch of 16: {gps:,.1f} gen/s "
               f"({16 * gps:,.0f} member-gen/s, compile {t_compile_b:.1f} s)", flush=True)
+    out["lazy_update"] = lazy_update_rows(2 if args.quick else 3, args.quick)
     out["raceline"] = raceline_generations(200 if args.quick else 1000)
     out["machine"]["loadavg_end"] = os.getloadavg()
     path = Path(__file__).resolve().parent / "results" / "bench_cmaes.json"

@@ -130,6 +130,64 @@ def test_tell_equals_cmaes_package_h_sigma_zero():
     _compare_tells(10, 10, True, generations=2, big_p_sigma=True, seed=3)
 
 
+def test_lazy_eigen_gap_is_the_tutorials_and_schedules_the_decompositions():
+    # tutorial Appendix B: decompose when counteval - eigeneval > lambda / (c1 + cmu) / N / 10
+    for n, lam in ((10, 10), (96, 64), (100, 6), (1200, 64)):
+        p = C.default_params(n, lam)
+        assert float(p.eigen_gap) == pytest.approx(lam / (float(p.c1) + float(p.c_mu)) / n / 10,
+                                                   rel=1e-12)
+    assert float(C.default_params(96, 64).eigen_gap) < 64       # decomposes every generation
+    p = C.default_params(100, 6)
+    gap = float(p.eigen_gap)
+    assert 18 < gap < 24                                        # every fourth generation
+    st = C.init(np.ones(100), 0.5, p)
+    key = jax.random.PRNGKey(1)
+    count_since, decomposed = 0, []
+    for g in range(8):
+        x = C.ask(jax.random.fold_in(key, g), st, p)
+        new = C.tell(st, p, x, sphere(x))
+        count_since += 6
+        due = count_since > gap
+        changed = not np.array_equal(np.asarray(new.B), np.asarray(st.B))
+        assert changed == due, (g, count_since, gap)
+        assert int(new.eigen_age) == (0 if due else count_since)
+        assert not np.array_equal(np.asarray(new.C), np.asarray(st.C))   # C updates every tell
+        count_since = 0 if due else count_since
+        decomposed.append(due)
+        st = new
+    assert decomposed == [False, False, False, True] * 2
+    with pytest.raises(ValueError, match="eigen_gap"):
+        C.default_params(10, eigen_gap=-1.0)
+
+
+def test_lazy_update_equals_cmaes_package_with_the_stale_decomposition():
+    """Between decompositions the package's tell, handed our older B and D, gives the same
+    mean, step size, C and paths; the decomposition, when due, its eigh of the same C."""
+    n, lam, gap = 8, 6, 15.0                                    # decompose every 3rd tell
+    rng = np.random.default_rng(4)
+    o = CMA(mean=rng.normal(size=n), sigma=0.6, seed=2, population_size=lam)
+    p = C.default_params(n, lam, eigen_gap=gap)
+    st = C.init(o._mean, o._sigma, p)
+    A = rng.normal(size=(n, n))
+    ages = []
+    for _ in range(9):
+        o._B, o._D = np.asarray(st.B).copy(), np.asarray(st.D).copy()  # ours, maybe stale
+        x = np.array([o.ask() for _ in range(lam)])
+        f = np.sum((x @ A) ** 2, axis=1)
+        st = st._replace(generation=jnp.int32(o.generation + 1))
+        o._B, o._D = np.asarray(st.B).copy(), np.asarray(st.D).copy()
+        st = C.tell(st, p, x, f)
+        o.tell(list(zip(x, f)))
+        ages.append(int(st.eigen_age))
+        for mine, theirs in ((st.mean, o._mean), (st.sigma, o._sigma), (st.C, o._C),
+                             (st.p_sigma, o._p_sigma), (st.p_c, o._pc)):
+            assert np.max(np.abs(np.asarray(mine) - theirs)) < 1e-10
+        if ages[-1] == 0:   # decomposed: B D^2 B^T is the package's C (its own eigh)
+            np.testing.assert_allclose((np.asarray(st.B) * np.asarray(st.D) ** 2) @ np.asarray(st.B).T,
+                                       o._C, atol=1e-12)
+    assert ages == [6, 12, 0] * 3
+
+
 def test_nonfinite_fitness_ranks_last_and_never_poisons():
     n, lam = 10, 10   # the shapes of the other ask/tell tests: no extra compile
     rng = np.random.default_rng(1)

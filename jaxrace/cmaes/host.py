@@ -77,6 +77,14 @@ def _save_checkpoint(path, state: CMAState, meta: dict):
     os.replace(tmp, path)
 
 
+def _state_leaf(z, name):
+    """``state_<name>`` of a checkpoint; a checkpoint from before the lazy eigen update
+    has no ``eigen_age``, and its B, D are fresh (it decomposed every tell): age 0."""
+    if name == "eigen_age" and "state_eigen_age" not in z.files:
+        return np.zeros((), np.int32)
+    return z[f"state_{name}"]
+
+
 def _load_checkpoint(path):
     path = os.fspath(path)
     if not os.path.isfile(path):
@@ -88,7 +96,7 @@ def _load_checkpoint(path):
     try:
         with np.load(path, allow_pickle=False) as z:
             try:
-                state = CMAState(**{k: z[f"state_{k}"] for k in CMAState._fields})
+                state = CMAState(**{k: _state_leaf(z, k) for k in CMAState._fields})
             except KeyError as e:
                 raise CheckpointError(f"resume_from: {path!r} is not a jaxrace.cmaes checkpoint "
                                       f"(missing {e})") from None

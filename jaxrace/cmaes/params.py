@@ -36,6 +36,9 @@ class CMAParams(NamedTuple):
       c1: () rank-one learning rate (eq. 57).
       c_mu: () rank-mu learning rate (eq. 58).
       chi_n: () E||N(0, I)|| ~ sqrt(n) (1 - 1/(4n) + 1/(21 n^2)).
+      eigen_gap: () evaluations between two eigen-decompositions of C (the tutorial's
+        lazy update, ``lambda / (c1 + c_mu) / n / 10``, its Appendix B code): below
+        lambda, every generation decomposes; 0 decomposes always.
       elitist_x0: () bool, initial-point elitism (see :func:`ask` and :func:`tell`).
     """
 
@@ -48,6 +51,7 @@ class CMAParams(NamedTuple):
     c1: Array
     c_mu: Array
     chi_n: Array
+    eigen_gap: Array
     elitist_x0: Array
 
     @property
@@ -159,7 +163,7 @@ def default_params(n: int, popsize: Optional[int] = None, *, active: bool = True
       elitist_x0: initial-point elitism (see :func:`ask`, :func:`tell`).
       **overrides: any :class:`CMAParams` field (``weights`` of shape (lambda,),
         ``mu_eff``, ``c_m``, ``c_sigma``, ``d_sigma``, ``c_c``, ``c1``, ``c_mu``,
-        ``chi_n``). Constants computed later from an overridden one use the override
+        ``chi_n``, ``eigen_gap``). Constants computed later from an overridden one use the override
         (e.g. ``c_mu`` enters the negative weights of eq. 53).
 
     Returns:
@@ -174,8 +178,13 @@ def default_params(n: int, popsize: Optional[int] = None, *, active: bool = True
     weights = _final_weights(raw, n, lam, mu_eff, mu_eff_minus, c1, c_mu, active)
     chi_n = float(overrides.get("chi_n", math.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n * n))))
     _check_rates(c_sigma, c_c, c1, c_mu)
+    # the tutorial's O(n^2) lazy update (Appendix B: "if counteval - eigeneval >
+    # lambda/(c1+cmu)/N/10"): C is decomposed once per that many evaluations
+    eigen_gap = float(overrides.get("eigen_gap", lam / (c1 + c_mu + 1e-23) / n / 10))
+    if not eigen_gap >= 0:
+        raise ValueError(f"default_params: eigen_gap must be >= 0, got {eigen_gap}")
     dt = float_dtype()
     f = lambda v: jnp.asarray(v, dtype=dt)  # noqa: E731
     return CMAParams(weights=f(weights), mu_eff=f(mu_eff), c_m=f(c_m), c_sigma=f(c_sigma),
                      d_sigma=f(d_sigma), c_c=f(c_c), c1=f(c1), c_mu=f(c_mu), chi_n=f(chi_n),
-                     elitist_x0=jnp.asarray(bool(elitist_x0)))
+                     eigen_gap=f(eigen_gap), elitist_x0=jnp.asarray(bool(elitist_x0)))

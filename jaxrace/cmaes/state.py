@@ -38,6 +38,8 @@ class CMAState(NamedTuple):
       f_hist: (H, 2) ring buffer of the best and worst finite fitness of the last H
         generations (the tolfun rule), row ``g % H`` written by the g-th tell.
       x0: (n,) initial point; f0: () its fitness once evaluated (elitism), else +inf.
+      eigen_age: () int32, evaluations since B and D were last computed from C (the lazy
+        update, ``params.eigen_gap``); B, D describe that older C until the next one.
     """
 
     mean: Array
@@ -55,6 +57,7 @@ class CMAState(NamedTuple):
     f_hist: Array
     x0: Array
     f0: Array
+    eigen_age: Array
 
 
 def warm_start(state: CMAState, x0=None) -> CMAState:
@@ -99,7 +102,8 @@ def _init(x0, sigma0, stds, fun_history):
     inf = jnp.asarray(jnp.inf, dt)
     return CMAState(mean=x0, sigma=jnp.asarray(sigma0, dt), C=C, B=B, D=D, p_sigma=z, p_c=z,
                     generation=i0, evaluations=i0, best_x=x0, best_f=inf, stall=i0,
-                    f_hist=jnp.full((fun_history, 2), jnp.inf, dt), x0=x0, f0=inf)
+                    f_hist=jnp.full((fun_history, 2), jnp.inf, dt), x0=x0, f0=inf,
+                    eigen_age=i0)
 
 
 def _is_traced(*xs) -> bool:

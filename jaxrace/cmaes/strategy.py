@@ -201,7 +201,7 @@ def _tell(state: CMAState, params: CMAParams, x, fitness):
     y_w, mean = _update_mean(state, params, ranked.y)
     p_sigma, norm_ps, sigma = _update_step_size(state, params, y_w)
     p_c, C = _update_covariance(state, params, ranked, y_w, norm_ps)
-    C, B, D = _decompose(C)
+    C, B, D, eigen_age = _lazy_decompose(state, params, C)
 
     # never poison the state: keep the old distribution if anything became non-finite
     finite = (jnp.all(jnp.isfinite(mean)) & jnp.isfinite(sigma) & jnp.all(jnp.isfinite(C))
@@ -219,7 +219,26 @@ def _tell(state: CMAState, params: CMAParams, x, fitness):
         stall=jnp.where(improved, 0, state.stall + 1).astype(jnp.int32),
         f_hist=state.f_hist.at[g % state.f_hist.shape[0]].set(
             jnp.stack([ranked.f_best, ranked.f_worst])),
-        x0=state.x0, f0=ranked.f0)
+        x0=state.x0, f0=ranked.f0, eigen_age=keep(eigen_age, state.eigen_age))
+
+
+def _lazy_decompose(state: CMAState, params: CMAParams, C):
+    """(tutorial, Appendix B) the O(n^2) lazy update: B and D from C only once
+    ``params.eigen_gap`` evaluations have passed since the last decomposition; until
+    then sampling and C^-1/2 use the older B, D (C itself is updated every tell).
+    Returns (C, B, D, eigen_age); ``lax.cond`` skips the eigh when not due (a batch of
+    runs under ``vmap`` computes it anyway and selects)."""
+    age = state.eigen_age + params.popsize
+    due = age > params.eigen_gap
+
+    def fresh(C):
+        C, B, D = _decompose(C)
+        return C, B, D, jnp.zeros_like(age)
+
+    def stale(C):
+        return 0.5 * (C + C.T), state.B, state.D, age
+
+    return jax.lax.cond(due, fresh, stale, C)
 
 
 tell = jax.jit(_tell)
@@ -232,7 +251,8 @@ Args:
   fitness: (lambda,) values to minimise; NaN/inf rank last and are ignored otherwise.
 
 Returns:
-  the new CMAState (eq. 41-47, then the eigen-decomposition of C).
+  the new CMAState (eq. 41-47, then the eigen-decomposition of C when the lazy
+  update's ``params.eigen_gap`` says it is due).
 """
 
 

@@ -197,7 +197,10 @@ def static_cma(arrays: dict):
     """The CMAState of ``static_arrays`` (dtypes kept)."""
     from jaxrace.cmaes import CMAState
 
-    return CMAState(*[jnp.asarray(arrays[f"cma_{k}"]) for k in CMAState._fields])
+    # arrays from before the lazy eigen update lack eigen_age; their B, D are fresh
+    return CMAState(*[jnp.asarray(arrays.get(f"cma_{k}", np.zeros((), np.int32)))
+                      if k == "eigen_age" else jnp.asarray(arrays[f"cma_{k}"])
+                      for k in CMAState._fields])
 
 
 def stack(trees: list):
