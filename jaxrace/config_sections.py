@@ -153,6 +153,11 @@ class AdaptConfig:
         fails at the next one: f1_aut crashed 5 times in 15 laps without the cap, once with
         it (kidney 9 and 4); it costs speed there (1.7 % -> 6.5 % above the OCP) and nothing
         at high grip or with the two patches.
+      local_friction: with ``friction_cap``, where the tyres read (``tyre_identification.
+        local_mu``, a quarter second's rolling median) below this fraction of the lap's
+        friction, the map nodes within ``radius`` of the car get that friction circle too:
+        a patch of low grip is capped after the first lap through it, before the blame
+        has crashed the car there often enough (0: off).
       error_point: the tracking error the feedback reads: "rear" (the paper's ``e_hat``, the
         rear axle's distance from the reference) or "footprint" (how far the car's
         rectangle reaches beyond its band around the reference, ``feedback.footprint_error``).
@@ -188,6 +193,7 @@ class AdaptConfig:
     limit_map: str = "single"
     identify_slip: bool = True
     friction_cap: bool = True
+    local_friction: float = 0.7
     error_point: str = "rear"
     conservative: str = "slide"
     grip_window: float = 0.5

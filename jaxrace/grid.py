@@ -73,6 +73,32 @@ def bilinear(values, origin, resolution, xy):
             + fx * ((1 - fy) * v10 + fy * v11))
 
 
+def min_near(values, origin, resolution, points, caps, active, radius, halfwidth: int):
+    """The node grid with every node within ``radius`` of an active point lowered to that
+    point's cap: ``min(value, cap)`` (the lowest cap where several reach a node).
+
+    Args:
+      values: (NX, NY) node values; origin: (2,) [m]; resolution: node spacing [m].
+      points: (J, 2) [m]; caps: (J,); active: (J,) bool.
+      radius: reach [m]; halfwidth: static window half-width in nodes, at least
+        ``ceil(radius / resolution)``.
+    Returns:
+      (NX, NY) values, unchanged where no active point reaches.
+    """
+    nx, ny = values.shape
+    centre = jnp.round((points - origin) / resolution).astype(jnp.int32)       # (J, 2)
+    r = jnp.arange(-halfwidth, halfwidth + 1)
+    dx, dy = jnp.meshgrid(r, r, indexing="ij")
+    cells = centre[:, None, :] + jnp.stack([dx.ravel(), dy.ravel()], axis=-1)[None]  # (J, W, 2)
+    near = jnp.linalg.norm(origin + cells * resolution - points[:, None, :], axis=-1) <= radius
+    inside = (cells[..., 0] >= 0) & (cells[..., 0] < nx) & (cells[..., 1] >= 0) & (cells[..., 1] < ny)
+    use = (near & inside & active[:, None]).ravel()
+    ix = jnp.clip(cells[..., 0], 0, nx - 1).ravel()
+    iy = jnp.clip(cells[..., 1], 0, ny - 1).ravel()
+    cap = jnp.broadcast_to(caps[:, None], near.shape).ravel()
+    return values.at[ix, iy].min(jnp.where(use, cap, jnp.inf).astype(values.dtype))
+
+
 def grid_lookup(grid: Grid, xy):
     """``bilinear`` on a ``Grid``: (..., 2) points [m] -> (...,) values."""
     return bilinear(grid.values, grid.origin, grid.resolution, xy)

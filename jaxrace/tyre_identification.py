@@ -7,20 +7,27 @@ about the grip limit: at mu 0.6 with the model at mu 1 the tracking error on kid
 above ``e_th`` however far the map is lowered (the loop ends 47 % above the OCP; with the
 model at the true 0.6, 11 %). At mu 1.1 the model at 0.6 is as bad the other way round.
 
-So after each lap the loop fits ``mu`` to what the car did, from the poses it observed
-(no friction is told): at the rear axle of a car with linear tyres in steady cornering
+So after each lap the loop reads ``mu`` off what the car did, from the poses it observed
+(no friction is told), by the single-track car's force balance at every sample: from the
+centre of gravity's motion (positions by central differences, its speed ``v``, body slip
+``beta`` and yaw rate ``r``)
 
-    alpha_r = -v_lat / v = a_y / (mu C_Sr g),      a_y = v psi_dot,
+    F_yf + F_yr = m v (beta_dot + r),      I r_dot = lf F_yf - lr F_yr
+    =>  F_yr = (lf m v (beta_dot + r) - I r_dot) / (lf + lr),
 
-with ``v_lat`` the rear axle's velocity across the heading. Central differences of the
-observed positions and headings at controller rate give ``v_lat`` and ``psi_dot``; the
-estimate is the median over the samples with ``|a_y| >= A_Y_MIN`` of each one's
+the rear tyre's force, and with its slip ``alpha_r = -beta + lr r / v`` and load
+``F_zr = m (g lf + a h) / (lf + lr)`` (CommonRoad's ST car, whose linear tyres give
+``F_yr = mu C_Sr F_zr alpha_r``) each sample's reading
 
-    1 / mu_k = alpha_r,k C_Sr g / a_y,k .
+    1 / mu_k = C_Sr alpha_r F_zr / F_yr .
 
-Measured on kidney's static raceline (ST car, no delay, no noise): mu 1.1 -> 1.085,
-0.9 -> 0.890, 0.6 -> 0.597, and 0.600 from a lap that crashed (linear tyres stay
-linear while the car slides, so sliding samples are as informative as the others).
+The lap's friction is the median of the readings (``identify_mu``); a rolling median
+along the lap gives the friction where the car is (``local_mu``), which finds a patch of
+low grip on the first lap through it. A first version used the steady-state law
+``alpha_r = a_y / (mu C_Sr g)``: its readings lag the yaw dynamics, so a 0.5 Hz slalom
+read 8 % high, the two 0.22 patches on kidney read 0.3-0.6 (and the samples just after
+them 0.5 on a 1.1 track); the force balance reads the patches at 0.22 and no window of
+the high-grip part of that lap below 0.82.
 Pure and jittable; every array (J,) or (J, 5), batch in front with vmap.
 """
 from __future__ import annotations
@@ -29,8 +36,10 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-#: Samples used by the fit: lateral acceleration at least this [m/s^2] (the slip of a
-#: straight is noise) and speed at least ``V_MIN`` [m/s].
+from jaxrace.plant import PlantParams
+
+#: Samples used by the fit: the rear tyre's force at least that of this lateral acceleration
+#: [m/s^2] (the slip of a straight is noise) and speed at least ``V_MIN`` [m/s].
 A_Y_MIN = 1.5
 V_MIN = 1.5
 #: Fewer usable samples than this in a lap: no estimate (the model keeps its friction).
@@ -85,36 +94,92 @@ def observed_motion(states, valid, period) -> ObservedMotion:
                           rate(states[:, 4]), inner)
 
 
-def rear_axle_slip(states, valid, period):
-    """(alpha_r, a_y, inner) (J,) each: rear slip angle [rad], lateral acceleration [m/s^2]
-    and the samples whose two neighbours are valid too (``observed_motion``).
+class TyreReadings(NamedTuple):
+    """Per-sample readings of the rear tyre (``rear_tyre_readings``), each (J,) or (J, 2).
 
-    Args:
-      states: (J, 5) observed states [x_rear, y_rear, psi, delta, v] at controller rate.
-      valid: (J,) bool samples driven; period: () controller period [s].
+    Attributes:
+      inv_mu: 1 / mu_k of each sample (module docstring; meaningless where not ``use``).
+      use: samples with a usable reading (rear force, speed, and two valid neighbours
+        either side for the second differences).
+      cg: (J, 2) centre of gravity [m] (where the plant reads the friction).
     """
+
+    inv_mu: jnp.ndarray
+    use: jnp.ndarray
+    cg: jnp.ndarray
+
+
+def rear_tyre_readings(states, valid, period, p: PlantParams) -> TyreReadings:
+    """``TyreReadings`` of a lap's observed states (J, 5) [x_rear, y_rear, psi, delta, v]
+    (valid (J,) bool, period () [s] between samples), by the force balance of the module
+    docstring with the car's parameters ``p`` (C_Sr, lf, lr, h, m, I, g)."""
+    lwb = p.lf + p.lr
+    psi = states[:, 2]
     m = observed_motion(states, valid, period)
-    psi, v = states[:, 2], states[:, 4]
-    v_lat = -jnp.sin(psi) * m.vx + jnp.cos(psi) * m.vy        # left of the heading
-    return -v_lat / jnp.maximum(v, V_MIN), v * m.psi_dot, m.inner
+    cg = states[:, :2] + p.lr * jnp.stack([jnp.cos(psi), jnp.sin(psi)], axis=-1)
+
+    def rate(a):
+        return (jnp.roll(a, -1) - jnp.roll(a, 1)) / (2.0 * period)
+
+    # CoG velocity = rear-axle velocity + r x (lr along the heading)
+    vx = m.vx - p.lr * jnp.sin(psi) * m.psi_dot
+    vy = m.vy + p.lr * jnp.cos(psi) * m.psi_dot
+    v = jnp.sqrt(vx * vx + vy * vy)
+    beta = jnp.arctan2(vy, vx) - psi
+    beta = (beta + jnp.pi) % (2.0 * jnp.pi) - jnp.pi
+    dbeta = jnp.roll(beta, -1) - jnp.roll(beta, 1)
+    beta_dot = ((dbeta + jnp.pi) % (2.0 * jnp.pi) - jnp.pi) / (2.0 * period)
+    r, r_dot, a = m.psi_dot, rate(m.psi_dot), rate(v)
+    fy_r = (p.lf * p.m * v * (beta_dot + r) - p.I * r_dot) / lwb
+    fz_r = p.m * (p.g * p.lf + a * p.h) / lwb
+    alpha_r = -beta + p.lr * r / jnp.maximum(v, V_MIN)
+    inner2 = m.inner & jnp.roll(m.inner, 1) & jnp.roll(m.inner, -1)
+    inner2 = inner2.at[:2].set(False).at[-2:].set(False)
+    use = inner2 & (jnp.abs(fy_r) >= A_Y_MIN * p.m * p.lf / lwb) & (v >= V_MIN)
+    inv_mu = p.C_Sr * alpha_r * fz_r / jnp.where(use, fy_r, 1.0)
+    return TyreReadings(jnp.where(use, inv_mu, jnp.nan), use, cg)
 
 
-def identify_mu(states, valid, period, C_Sr, g, mu_prev) -> SlipFit:
+def identify_mu(states, valid, period, p: PlantParams, mu_prev) -> SlipFit:
     """The friction of the MPC's slip model fitted to one lap (module docstring).
 
     Args:
       states: (J, 5) observed states; valid: (J,) bool; period: () controller period [s];
-      C_Sr: () rear cornering stiffness per unit load and friction [1/rad]; g: () [m/s^2];
-      mu_prev: () the model's friction on this lap (kept where the lap cannot tell).
+      p: the car's parameters (``problem.plant_params``); mu_prev: () the model's friction
+        on this lap (kept where the lap cannot tell).
     """
-    alpha_r, a_y, inner = rear_axle_slip(states, valid, period)
-    use = inner & (jnp.abs(a_y) >= A_Y_MIN) & (states[:, 4] >= V_MIN)
-    n = jnp.sum(use)
+    return fit_readings(rear_tyre_readings(states, valid, period, p), mu_prev)
+
+
+def fit_readings(reading: TyreReadings, mu_prev) -> SlipFit:
+    """``identify_mu`` from a lap's ``TyreReadings``."""
+    n = jnp.sum(reading.use)
     # the median of the samples' own 1 / mu: where the grip varies (two patches of mu 0.22
-    # on a mu 1.1 track) the few samples that slide in the patches do not pull the whole
-    # lap's model toward them, as they pull a least-squares fit
-    inv_k = alpha_r * C_Sr * g / jnp.where(use, a_y, 1.0)
-    inv_mu = jnp.nanmedian(jnp.where(use, inv_k, jnp.nan))
+    # on a mu 1.1 track) the few samples in the patches do not pull the whole lap's model
+    # toward them, as they pull a least-squares fit
+    inv_mu = jnp.nanmedian(reading.inv_mu)
     fitted = (n >= MIN_SAMPLES) & (inv_mu > 0)
     mu = jnp.clip(1.0 / jnp.where(fitted, inv_mu, 1.0), *MU_RANGE)
     return SlipFit(jnp.where(fitted, mu, mu_prev), fitted, n.astype(jnp.int32))
+
+
+#: Samples in the rolling median of ``local_mu`` (odd): 5 at 20 Hz is a quarter second.
+LOCAL_WINDOW = 5
+
+
+def local_mu(reading: TyreReadings):
+    """(mu (J,), known (J,) bool): the friction where the car is, the rolling median of
+    ``LOCAL_WINDOW`` consecutive readings (a reading of its own is too noisy: in transients
+    single samples read 0.5 on a 1.1 track); ``known`` where the window holds a majority of
+    usable readings."""
+    h = LOCAL_WINDOW // 2
+    window = jnp.stack([jnp.roll(reading.inv_mu, k) for k in range(-h, h + 1)], axis=-1)
+    # column k holds sample j - k; no window across the lap's ends (not periodic in time)
+    source = jnp.arange(reading.inv_mu.shape[0])[:, None] - jnp.arange(-h, h + 1)[None, :]
+    inside = (source >= 0) & (source < reading.inv_mu.shape[0])
+    window = jnp.where(inside, window, jnp.nan)
+    count = jnp.sum(jnp.isfinite(window), axis=-1)
+    inv = jnp.nanmedian(window, axis=-1)
+    known = reading.use & (count > h) & (inv > 0)
+    mu = jnp.clip(1.0 / jnp.where(known, inv, 1.0), *MU_RANGE)
+    return mu, known

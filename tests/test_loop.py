@@ -272,3 +272,46 @@ def test_friction_cap_puts_every_cell_inside_the_identified_friction_circle(setu
         np.testing.assert_array_equal(m_par[inside], np.asarray(M)[inside])
     same = loop.cap_to_friction(p, cmap, mu, jnp.asarray(False))
     np.testing.assert_array_equal(np.asarray(same.M), np.asarray(cmap.M))
+
+
+def test_local_friction_caps_the_nodes_near_a_patch_only(setup):
+    """``adapt.local_friction``: samples whose rolling tyre reading is below that fraction of
+    the lap's mu lower the nodes within ``radius`` of their CoG to their own circle; a node
+    farther than ``radius`` from every such sample keeps the global cap; above the fraction
+    (or with the option off) the readings change nothing. Checked node by node against the
+    distances computed here."""
+    from jaxrace.tyre_identification import LOCAL_WINDOW, TyreReadings
+    track, config, problem, state = setup
+    cfg = dataclasses.replace(config, adapt=dataclasses.replace(config.adapt, friction_cap=True,
+                                                                local_friction=0.7))
+    p = dataclasses.replace(problem, config=cfg)
+    cmap = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), p.cmap)
+    cmap = cmap._replace(M=jnp.full(cmap.M.shape, 1.5))
+    J = 40
+    xy = np.asarray(track.xy)[::max(len(track.xy) // J, 1)][:J]
+    inv = np.full(J, 1 / 1.1)
+    inv[10:20] = 1 / 0.3                                   # a patch of mu 0.3 under 10 samples
+    readings = TyreReadings(jnp.asarray(inv), jnp.ones(J, bool), jnp.asarray(xy))
+    mu = jnp.asarray(1.1)
+    capped = np.asarray(loop.cap_to_friction(p, cmap, mu, jnp.asarray(True), readings).M)
+    reach = max(float(cmap.a_par_nominal), float(cmap.a_perp_nominal))   # the ellipse
+    nx, ny = cmap.M.shape
+    nodes = np.asarray(cmap.origin) + float(cmap.resolution) * np.stack(
+        np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij"), -1)
+    h = LOCAL_WINDOW // 2
+    low = np.arange(J)                                    # windows with a majority in the patch
+    low = low[[np.median(inv[max(j - h, 0):j + h + 1]) == 1 / 0.3 for j in low]]
+    assert list(low) == list(range(10, 20))
+    d = np.min(np.linalg.norm(nodes[:, :, None, :] - xy[low][None, None], axis=-1), axis=-1)
+    near = d <= cfg.adapt.radius - 1e-9
+    far = d > cfg.adapt.radius + 1e-9
+    np.testing.assert_allclose(capped[near], 0.3 * 9.81 / reach)
+    np.testing.assert_allclose(capped[far], min(1.5, 1.1 * 9.81 / reach))
+    assert near.sum() > 10
+    off = dataclasses.replace(p, config=dataclasses.replace(
+        cfg, adapt=dataclasses.replace(cfg.adapt, local_friction=0.0)))
+    np.testing.assert_allclose(np.asarray(loop.cap_to_friction(off, cmap, mu, jnp.asarray(True), readings).M),
+                               min(1.5, 1.1 * 9.81 / reach))
+    mild = TyreReadings(jnp.asarray(np.where(inv > 1, 1 / 0.9, inv)), readings.use, readings.cg)
+    np.testing.assert_allclose(np.asarray(loop.cap_to_friction(p, cmap, mu, jnp.asarray(True), mild).M),
+                               min(1.5, 1.1 * 9.81 / reach))

@@ -8,8 +8,8 @@ import jax.numpy as jnp
 
 from jaxrace import cmaes, feedback, nurbs, sim, timing, tyre_identification
 from jaxrace.constraint_map import ConstraintMap, lateral_scale_at, scale_at, split_map
-from jaxrace.feedback import FeedbackParams
-from jaxrace.grid import Grid
+from jaxrace.feedback import FeedbackParams, window_halfwidth
+from jaxrace.grid import Grid, min_near
 from jaxrace.optimize import polish_per_stage, polish_stages
 from jaxrace.problem import (RacelineProblem, feedback_params, map_limits, mpc_slip, mpc_weights,
                              plant_params, sim_settings, slip_at, vehicle_params, wide_dtype)
@@ -312,26 +312,30 @@ def _slip_on(problem: RacelineProblem) -> bool:
     return mpc_slip(problem.config)["slip_rear"] > 0
 
 
-def _next_slip_mu(problem: RacelineProblem, lap: sim.LapResult, slip_mu):
-    """(mu, fitted): friction of the MPC's slip model for the next lap, refit to this lap's
-    observed poses (``tyre_identification.identify_mu``) with ``adapt.identify_slip``, else
-    unchanged; whether this lap gave a fit."""
-    if not (problem.config.adapt.identify_slip and _slip_on(problem)):
-        return slip_mu, jnp.asarray(False)
+def _tyre_readings(problem: RacelineProblem, lap: sim.LapResult, dt):
+    """The lap's ``tyre_identification.TyreReadings``; the last ``CRASH_CUT`` seconds before
+    a crash left out (the car sliding into the wall, out of control: large angles, a spin)."""
     s = problem.config.sim
-    dt = slip_mu.dtype
     period = s.dt * s.substeps
-    # the last half second before a crash is the car sliding into the wall, out of control
-    # (large angles, a spin): not the tyre law the MPC's model needs
     j = jnp.arange(lap.valid.shape[0])
     cut = max(int(round(tyre_identification.CRASH_CUT / period)), 1)
     steady = lap.valid & ~(lap.crashed & (j > lap.crash_index - cut))
-    fit = tyre_identification.identify_mu(jnp.asarray(lap.states, dt), steady, period, s.C_Sr,
-                                          G, slip_mu)
-    return fit.mu.astype(dt), fit.fitted
+    return tyre_identification.rear_tyre_readings(jnp.asarray(lap.states, dt), steady, period,
+                                                  plant_params(problem.config))
 
 
-def cap_to_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted) -> ConstraintMap:
+def _next_slip_mu(problem: RacelineProblem, readings, slip_mu):
+    """(mu, fitted): friction of the MPC's slip model for the next lap, refit to this lap's
+    tyre readings (``tyre_identification.fit_readings``) with ``adapt.identify_slip``, else
+    unchanged; whether this lap gave a fit."""
+    if not (problem.config.adapt.identify_slip and _slip_on(problem)):
+        return slip_mu, jnp.asarray(False)
+    fit = tyre_identification.fit_readings(readings, slip_mu)
+    return fit.mu.astype(slip_mu.dtype), fit.fitted
+
+
+def cap_to_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
+                    readings=None) -> ConstraintMap:
     """The map with no limit beyond the friction circle ``mu g`` of the identified tyres
     (``adapt.friction_cap``; ``fitted``: only after a lap that gave a fit).
 
@@ -341,17 +345,31 @@ def cap_to_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted) -
     corner of the static plan is beyond the tyres, and the blame lowers only the one that
     failed; the next lap then fails at the next corner, and so on. The cap lowers all of them
     after the first failure, from what the car measured of its own tyres (the friction is
-    still never told)."""
-    if not (problem.config.adapt.friction_cap and problem.config.adapt.identify_slip
-            and _slip_on(problem)):
+    still never told). With ``readings`` (the lap's ``TyreReadings``) and
+    ``adapt.local_friction``, the nodes near samples that read less than that fraction of
+    ``mu`` get the circle of their own reading (``tyre_identification.local_mu``)."""
+    a = problem.config.adapt
+    if not (a.friction_cap and a.identify_slip and _slip_on(problem)):
         return cmap
     A, B = cmap.a_par_nominal.astype(mu.dtype), cmap.a_perp_nominal.astype(mu.dtype)
-    grip = mu * G
-    if cmap.split:
-        return cmap._replace(M=jnp.where(fitted, jnp.minimum(cmap.M, grip / A), cmap.M),
-                             M_perp=jnp.where(fitted, jnp.minimum(cmap.M_perp, grip / B), cmap.M_perp))
     reach = jnp.maximum(A, B) if problem.combined else jnp.sqrt(A * A + B * B)
-    return cmap._replace(M=jnp.where(fitted, jnp.minimum(cmap.M, grip / reach), cmap.M))
+    grip, patch = mu * G, None
+    if readings is not None and a.local_friction > 0:
+        local, known = tyre_identification.local_mu(readings)
+        patch = fitted & known & (local < a.local_friction * mu)
+        local_grip = local.astype(mu.dtype) * G
+        halfwidth = window_halfwidth(a.radius, a.map_resolution)
+
+    def capped(M, semi_axis):
+        M = jnp.where(fitted, jnp.minimum(M, grip / semi_axis), M)
+        if patch is None:
+            return M
+        return min_near(M, cmap.origin, cmap.resolution, readings.cg.astype(mu.dtype),
+                        local_grip / semi_axis, patch, a.radius, halfwidth)
+
+    if cmap.split:
+        return cmap._replace(M=capped(cmap.M, A), M_perp=capped(cmap.M_perp, B))
+    return cmap._replace(M=capped(cmap.M, reach))
 
 
 def _observed_range(cmap: ConstraintMap, V0: float):
@@ -385,10 +403,11 @@ def step(problem: RacelineProblem, state: LoopState, friction: Grid):
     ref = reference_of(problem, state.theta, planning_map(cmap, g.explore))
     lap = drive(problem, ref, friction, jax.random.fold_in(jax.random.PRNGKey(state.seed), lap_no),
                 state.mpc_slip_mu)
-    slip_mu, fitted = _next_slip_mu(problem, lap, state.mpc_slip_mu)
+    readings = _tyre_readings(problem, lap, state.mpc_slip_mu.dtype)
+    slip_mu, fitted = _next_slip_mu(problem, readings, state.mpc_slip_mu)
     fb = g.feedback._replace(w_plus=g.feedback.w_plus * state.progress_scale)
     learned = learn(problem, cmap, ref, lap, fb)
-    learned = learned._replace(cmap=cap_to_friction(problem, learned.cmap, slip_mu, fitted))
+    learned = learned._replace(cmap=cap_to_friction(problem, learned.cmap, slip_mu, fitted, readings))
     scale = jnp.where(learned.failed, state.progress_scale * g.failure_backoff, state.progress_scale)
     key = jax.random.fold_in(jax.random.PRNGKey(state.seed + lap_no), 0)
     theta, cma, history = replan(problem, state.theta, state.cma,
