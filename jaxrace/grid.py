@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -59,16 +58,17 @@ def bilinear(values, origin, resolution, xy):
     iy = jnp.clip(jnp.floor(gy).astype(jnp.int32), 0, max(ny - 2, 0))
     fx = gx - ix
     fy = gy - iy
-    # one gather of the cell's 2 x 2 window of nodes: no table to build, and 1.8x faster
-    # than four 1-D gathers from the flattened grid inside an optimiser's loop on XLA:CPU
-    size = (2 if nx > 1 else 1, 2 if ny > 1 else 1)
-    idx = jnp.stack([ix, iy], axis=-1)
-    dims = jax.lax.GatherDimensionNumbers(offset_dims=(idx.ndim - 1, idx.ndim),
-                                          collapsed_slice_dims=(), start_index_map=(0, 1))
-    c = jax.lax.gather(values, idx, dims, slice_sizes=size,
-                       mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
-    v00, v01 = c[..., 0, 0], c[..., 0, size[1] - 1]
-    v10, v11 = c[..., size[0] - 1, 0], c[..., size[0] - 1, size[1] - 1]
+    dx = 1 if nx > 1 else 0
+    dy = 1 if ny > 1 else 0
+    # 1-D gathers from the flattened grid: the whole objective ran 1.2-1.3x faster on
+    # XLA:CPU than with 2-D gathers and their bounds handling (issue 3)
+    flat = values.reshape(-1)
+    k = ix * ny + iy
+
+    def at(offset):
+        return flat.at[k + offset].get(mode="promise_in_bounds")
+
+    v00, v01, v10, v11 = at(0), at(dy), at(dx * ny), at(dx * ny + dy)
     return ((1 - fx) * ((1 - fy) * v00 + fy * v01)
             + fx * ((1 - fy) * v10 + fy * v11))
 

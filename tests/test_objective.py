@@ -100,11 +100,6 @@ def test_distance_penalty_is_monotone_in_the_violation():
     np.testing.assert_allclose(pd[4:], (np.array(radii[4:]) - R - 0.7) ** 2, rtol=3e-2)
 
 
-def test_default_chunk_keeps_about_64k_samples_per_chunk():
-    from jaxrace.objective import default_chunk
-    assert [default_chunk(S) for S in (1000, 1700, 6200, 65536, 10 ** 6, 1)] == [64, 32, 8, 1, 1, 65536]
-
-
 def test_batched_equals_single_and_float32_close():
     sdf, origin, _ = annulus_sdf()
     cmap = ConstraintMap.create((-7, -7, 7, 7))
