@@ -126,12 +126,18 @@ def jaxrace_batch(n, lam, members, gens, block):
     return lambda: C.run_batch(sphere, x0, 0.3, generations=gens, **kw)
 
 
+#: Timed runs of each raceline variant (the least is reported; the VM's speed drifts by up to
+#: 20 % between back-to-back runs).
+REPEATS = 3
+
+
 def raceline_generations(generations: int = 1000, popsize: int = 64, n_samples: int = 1000):
     """The static optimiser's own loop on the demo track: ``generations`` CMA-ES generations
     of the raceline objective (kidney, 24 control points: dimension 96) at ``popsize`` x
     ``n_samples`` in one compiled ``run_generations`` scan, after a compile run; and the
     objective alone (``generations`` populations through ``problem.cost_fn()``) and the
-    CMA-ES update alone (the sphere in its place), so the split is measured."""
+    CMA-ES update alone (the sphere in its place), so the split is measured; each the least
+    of ``REPEATS`` runs."""
     from jaxrace.config import load
     from jaxrace.optimize import initial_theta
     from jaxrace.problem import RacelineProblem
@@ -147,27 +153,35 @@ def raceline_generations(generations: int = 1000, popsize: int = 64, n_samples: 
     args = problem.objective_args()
     key = jax.random.PRNGKey(0)
 
+    # the track's arrays are arguments of the compiled program, as in ``cmaes.run`` (as
+    # compile-time constants XLA:CPU runs some layouts faster than any real run sees)
     def scan(objective, objective_args):
-        fn = jax.jit(lambda st: C.run_generations(objective, st, params, stop, key, objective_args,
-                                                   length=generations,
-                                                   objective_dtype=problem.dtype)[0])
+        fn = jax.jit(lambda st, a: C.run_generations(objective, st, params, stop, key, a,
+                                                      length=generations,
+                                                      objective_dtype=problem.dtype)[0])
         t = time.perf_counter()
-        jax.block_until_ready(fn(state0))
+        jax.block_until_ready(fn(state0, objective_args))
         first = time.perf_counter() - t
-        t = time.perf_counter()
-        jax.block_until_ready(fn(state0))
-        return first, time.perf_counter() - t
+        runs = []
+        for _ in range(REPEATS):   # the least of a few runs: the closest to the unloaded cost
+            t = time.perf_counter()
+            jax.block_until_ready(fn(state0, objective_args))
+            runs.append(time.perf_counter() - t)
+        return first, min(runs)
 
     cost = problem.cost_fn()
     full_first, full = scan(cost, args)
     _, update_only = scan(lambda x: sphere(x - jnp.asarray(theta0, x.dtype)), ())
     X = jnp.asarray(np.asarray(C.ask(key, state0, params)), problem.dtype)
-    many = jax.jit(lambda X: jax.lax.map(lambda i: cost(X + 1e-6 * i, *args).sum(),
-                                         jnp.arange(generations, dtype=X.dtype)))
-    jax.block_until_ready(many(X))
-    t = time.perf_counter()
-    jax.block_until_ready(many(X))
-    objective_only = time.perf_counter() - t
+    many = jax.jit(lambda X, a: jax.lax.map(lambda i: cost(X + 1e-6 * i, *a).sum(),
+                                            jnp.arange(generations, dtype=X.dtype)))
+    jax.block_until_ready(many(X, args))
+    runs = []
+    for _ in range(REPEATS):
+        t = time.perf_counter()
+        jax.block_until_ready(many(X, args))
+        runs.append(time.perf_counter() - t)
+    objective_only = min(runs)
     row = dict(track="kidney", dimension=n, popsize=popsize, n_samples=n_samples,
                generations=generations, compile_and_first_s=full_first, run_s=full,
                objective_only_s=objective_only, update_only_s=update_only)
