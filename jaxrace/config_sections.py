@@ -156,8 +156,11 @@ class AdaptConfig:
       local_friction: with ``friction_cap``, where the tyres read (``tyre_identification.
         local_mu``, a quarter second's rolling median) below this fraction of the lap's
         friction, the map nodes within ``radius`` of the car get that friction circle too:
-        a patch of low grip is capped after the first lap through it, before the blame
-        has crashed the car there often enough (0: off).
+        a patch of low grip is capped after the first lap through it (0: off, the
+        default). Measured with two 0.22 patches (3 maps x 3 seeds, 15 laps) it reads the
+        patches right but does not prevent their crashes (the same 4 per run on Operngasse_9
+        and levine, 2 on f1_aut) and ends 0.4 to 3 points slower: the MPC still predicts
+        the slip of the lap's friction there, 5 times too little.
       error_point: the tracking error the feedback reads: "rear" (the paper's ``e_hat``, the
         rear axle's distance from the reference) or "footprint" (how far the car's
         rectangle reaches beyond its band around the reference, ``feedback.footprint_error``).
@@ -193,7 +196,7 @@ class AdaptConfig:
     limit_map: str = "single"
     identify_slip: bool = True
     friction_cap: bool = True
-    local_friction: float = 0.7
+    local_friction: float = 0.0
     error_point: str = "rear"
     conservative: str = "slide"
     grip_window: float = 0.5
