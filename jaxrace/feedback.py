@@ -48,6 +48,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxrace.config import AdaptConfig as _A  # every default below is written once, there
+from jaxrace.grid import window_nodes
 from jaxrace.tyre_identification import observed_motion
 
 
@@ -383,19 +384,8 @@ def map_update(M, V, origin, resolution, points, error, measured, radius, params
     Returns:
       MapUpdate (M_new, V_new, updated, failed).
     """
-    nx, ny = M.shape
-    g = (points - origin) / resolution
-    centre = jnp.round(g).astype(jnp.int32)                              # (K, 2)
-    r = jnp.arange(-halfwidth, halfwidth + 1)
-    dx, dy = jnp.meshgrid(r, r, indexing="ij")
-    offs = jnp.stack([dx.ravel(), dy.ravel()], axis=-1)                  # (W, 2)
-    cells = centre[:, None, :] + offs[None, :, :]                        # (K, W, 2)
-    node = origin + cells * resolution
-    near = jnp.linalg.norm(node - points[:, None, :], axis=-1) <= radius
-    inside = (cells[..., 0] >= 0) & (cells[..., 0] < nx) & (cells[..., 1] >= 0) & (cells[..., 1] < ny)
-    use = near & inside & measured[:, None]
-    ix = jnp.clip(cells[..., 0], 0, nx - 1).ravel()
-    iy = jnp.clip(cells[..., 1], 0, ny - 1).ravel()
+    ix, iy, near = window_nodes(points, origin, resolution, M.shape, radius, halfwidth)
+    use = near & measured[:, None]
     e = jnp.broadcast_to(error[:, None], use.shape).ravel()
     use = use.ravel()
     is_neg = use & (e < 0)

@@ -73,6 +73,29 @@ def bilinear(values, origin, resolution, xy):
             + fx * ((1 - fy) * v10 + fy * v11))
 
 
+def window_nodes(points, origin, resolution, shape, radius, halfwidth: int):
+    """The nodes near each point: the (2 halfwidth + 1)^2 window around its nearest node.
+
+    Args:
+      points: (J, 2) [m]; origin: (2,) [m]; resolution: node spacing [m];
+      shape: (NX, NY) of the grid; radius: reach [m]; halfwidth: static, at least
+        ``ceil(radius / resolution)``.
+    Returns:
+      (ix, iy, near): node indices (J * W,) clipped into the grid, and (J, W) bool, the
+      window nodes inside the grid within ``radius`` of their point.
+    """
+    nx, ny = shape
+    centre = jnp.round((points - origin) / resolution).astype(jnp.int32)       # (J, 2)
+    r = jnp.arange(-halfwidth, halfwidth + 1)
+    dx, dy = jnp.meshgrid(r, r, indexing="ij")
+    cells = centre[:, None, :] + jnp.stack([dx.ravel(), dy.ravel()], axis=-1)[None]  # (J, W, 2)
+    near = jnp.linalg.norm(origin + cells * resolution - points[:, None, :], axis=-1) <= radius
+    inside = (cells[..., 0] >= 0) & (cells[..., 0] < nx) & (cells[..., 1] >= 0) & (cells[..., 1] < ny)
+    ix = jnp.clip(cells[..., 0], 0, nx - 1).ravel()
+    iy = jnp.clip(cells[..., 1], 0, ny - 1).ravel()
+    return ix, iy, near & inside
+
+
 def min_near(values, origin, resolution, points, caps, active, radius, halfwidth: int):
     """The node grid with every node within ``radius`` of an active point lowered to that
     point's cap: ``min(value, cap)`` (the lowest cap where several reach a node).
@@ -80,21 +103,12 @@ def min_near(values, origin, resolution, points, caps, active, radius, halfwidth
     Args:
       values: (NX, NY) node values; origin: (2,) [m]; resolution: node spacing [m].
       points: (J, 2) [m]; caps: (J,); active: (J,) bool.
-      radius: reach [m]; halfwidth: static window half-width in nodes, at least
-        ``ceil(radius / resolution)``.
+      radius: reach [m]; halfwidth: static window half-width in nodes (``window_nodes``).
     Returns:
       (NX, NY) values, unchanged where no active point reaches.
     """
-    nx, ny = values.shape
-    centre = jnp.round((points - origin) / resolution).astype(jnp.int32)       # (J, 2)
-    r = jnp.arange(-halfwidth, halfwidth + 1)
-    dx, dy = jnp.meshgrid(r, r, indexing="ij")
-    cells = centre[:, None, :] + jnp.stack([dx.ravel(), dy.ravel()], axis=-1)[None]  # (J, W, 2)
-    near = jnp.linalg.norm(origin + cells * resolution - points[:, None, :], axis=-1) <= radius
-    inside = (cells[..., 0] >= 0) & (cells[..., 0] < nx) & (cells[..., 1] >= 0) & (cells[..., 1] < ny)
-    use = (near & inside & active[:, None]).ravel()
-    ix = jnp.clip(cells[..., 0], 0, nx - 1).ravel()
-    iy = jnp.clip(cells[..., 1], 0, ny - 1).ravel()
+    ix, iy, near = window_nodes(points, origin, resolution, values.shape, radius, halfwidth)
+    use = (near & active[:, None]).ravel()
     cap = jnp.broadcast_to(caps[:, None], near.shape).ravel()
     return values.at[ix, iy].min(jnp.where(use, cap, jnp.inf).astype(values.dtype))
 
