@@ -80,18 +80,24 @@ class ObservedMotion(NamedTuple):
     inner: jnp.ndarray
 
 
+def _rate(a, period):
+    """Central difference (J,) of a sampled signal (wraps at the ends; ``inner`` masks them)."""
+    return (jnp.roll(a, -1) - jnp.roll(a, 1)) / (2.0 * period)
+
+
+def _wrap(angle):
+    """Angle(s) wrapped into [-pi, pi)."""
+    return (angle + jnp.pi) % (2.0 * jnp.pi) - jnp.pi
+
+
 def observed_motion(states, valid, period) -> ObservedMotion:
     """``ObservedMotion`` of states (J, 5) [x_rear, y_rear, psi, delta, v] (valid (J,) bool,
     period () [s] between samples); also read by ``feedback.executed_grip``."""
-    def rate(a):
-        return (jnp.roll(a, -1) - jnp.roll(a, 1)) / (2.0 * period)
-
-    dpsi = jnp.roll(states[:, 2], -1) - jnp.roll(states[:, 2], 1)
-    dpsi = (dpsi + jnp.pi) % (2.0 * jnp.pi) - jnp.pi
+    dpsi = _wrap(jnp.roll(states[:, 2], -1) - jnp.roll(states[:, 2], 1))
     inner = valid & jnp.roll(valid, 1) & jnp.roll(valid, -1)
     inner = inner.at[0].set(False).at[-1].set(False)
-    return ObservedMotion(rate(states[:, 0]), rate(states[:, 1]), dpsi / (2.0 * period),
-                          rate(states[:, 4]), inner)
+    return ObservedMotion(_rate(states[:, 0], period), _rate(states[:, 1], period),
+                          dpsi / (2.0 * period), _rate(states[:, 4], period), inner)
 
 
 class TyreReadings(NamedTuple):
@@ -118,23 +124,19 @@ def rear_tyre_readings(states, valid, period, p: PlantParams) -> TyreReadings:
     m = observed_motion(states, valid, period)
     cg = states[:, :2] + p.lr * jnp.stack([jnp.cos(psi), jnp.sin(psi)], axis=-1)
 
-    def rate(a):
-        return (jnp.roll(a, -1) - jnp.roll(a, 1)) / (2.0 * period)
-
     # CoG velocity = rear-axle velocity + r x (lr along the heading)
     vx = m.vx - p.lr * jnp.sin(psi) * m.psi_dot
     vy = m.vy + p.lr * jnp.cos(psi) * m.psi_dot
     v = jnp.sqrt(vx * vx + vy * vy)
-    beta = jnp.arctan2(vy, vx) - psi
-    beta = (beta + jnp.pi) % (2.0 * jnp.pi) - jnp.pi
-    dbeta = jnp.roll(beta, -1) - jnp.roll(beta, 1)
-    beta_dot = ((dbeta + jnp.pi) % (2.0 * jnp.pi) - jnp.pi) / (2.0 * period)
-    r, r_dot, a = m.psi_dot, rate(m.psi_dot), rate(v)
+    beta = _wrap(jnp.arctan2(vy, vx) - psi)
+    beta_dot = _wrap(jnp.roll(beta, -1) - jnp.roll(beta, 1)) / (2.0 * period)
+    r, r_dot, a = m.psi_dot, _rate(m.psi_dot, period), _rate(v, period)
     fy_r = (p.lf * p.m * v * (beta_dot + r) - p.I * r_dot) / lwb
     fz_r = p.m * (p.g * p.lf + a * p.h) / lwb
     alpha_r = -beta + p.lr * r / jnp.maximum(v, V_MIN)
+    # the rates of rates need two valid samples either side (inner is False at both ends,
+    # so the rolls never reach across them)
     inner2 = m.inner & jnp.roll(m.inner, 1) & jnp.roll(m.inner, -1)
-    inner2 = inner2.at[:2].set(False).at[-2:].set(False)
     use = inner2 & (jnp.abs(fy_r) >= A_Y_MIN * p.m * p.lf / lwb) & (v >= V_MIN)
     inv_mu = p.C_Sr * alpha_r * fz_r / jnp.where(use, fy_r, 1.0)
     return TyreReadings(jnp.where(use, inv_mu, jnp.nan), use, cg)
