@@ -42,7 +42,7 @@ _NONNEGATIVE = {
                   "polish_steps"},
     "adapt": {"laps", "generations_per_lap", "polish_steps", "w_plus", "Q", "M_min",
               "relative_progress", "explore"},
-    "sim": {"q_pos", "q_head", "q_v", "r_da", "r_ddd", "r_a", "r_dd", "w_bound", "mpc_slip_mu", "disturbance_gain", "disturbance_lateral", "disturbance_yaw", "v_switch",
+    "sim": {"q_pos", "q_head", "q_v", "r_da", "r_ddd", "r_a", "r_dd", "w_bound", "mpc_slip_mu", "mpc_slip_heading", "disturbance_gain", "disturbance_lateral", "disturbance_yaw", "v_switch",
             "delay_steps", "noise_pos", "noise_heading", "noise_steer", "noise_speed"},
 }
 #: Plants the simulator offers (``[sim] plant``).
@@ -172,7 +172,7 @@ def _validate_sim(config: Config, source: str) -> None:
                           f"{config.vehicle.wheelbase}, got {sim.lr}")
     if not sim.tyre_E <= 1.0:
         raise ConfigError(f"{source}: [sim] tyre_E must be <= 1 (the Magic Formula), got {sim.tyre_E}")
-    for key in ("disturbance_gain", "disturbance_lateral", "disturbance_yaw"):
+    for key in ("disturbance_gain", "disturbance_lateral", "disturbance_yaw", "mpc_slip_heading"):
         if not getattr(sim, key) <= 1.0:
             raise ConfigError(f"{source}: [sim] {key} must be in [0, 1], got {getattr(sim, key)}")
     if sim.delay_steps > 20:

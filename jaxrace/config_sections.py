@@ -231,6 +231,8 @@ class SimConfig:
         prediction then has their steady slip, ``1 / (mpc_slip_mu C_S g)`` rad per m/s^2 of
         lateral acceleration per axle (``vehicle.ks_dynamics``), so only the grip it does not
         know shows as tracking error; 0: plain KS (always for the kinematic plant).
+      mpc_slip_heading: 1 or 0: the MPC's heading reference turned into the turn by the
+        model's steady rear slip angle (``mpc.heading_reference``; 0: the path's tangent).
       disturbance_gain: filter gain in [0, 1] of the MPC's disturbance estimate (offset-free
         MPC: the sideways drift and yaw-rate offset the kinematic model misses,
         ``mpc.update_disturbance``; 0: the nominal model alone); disturbance_lateral,
@@ -276,6 +278,7 @@ class SimConfig:
     r_dd: float = 1e-2
     w_bound: float = 1e3
     mpc_slip_mu: float = 1.0
+    mpc_slip_heading: float = 1.0
     disturbance_gain: float = 0.0
     disturbance_lateral: float = 1.0
     disturbance_yaw: float = 1.0

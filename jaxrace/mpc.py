@@ -14,7 +14,8 @@ The optimal control problem (the same in ``mpc_casadi``), over inputs
     s.t.   -a_max <= a_k <= a_max,  -delta_dot_max <= delta_dot_k <= delta_dot_max
 
 with ``u_{-1}`` the input applied last and the reference heading unwrapped
-continuously from the car's heading. The steering-angle and speed bounds are
+continuously from the car's heading, turned into the turn by the model's steady rear
+slip angle where the model has tyres (``heading_reference``). The steering-angle and speed bounds are
 exterior penalties (they are state bounds, not input boxes; the plant enforces
 them hard anyway).
 
@@ -79,6 +80,8 @@ class MPCWeights(NamedTuple):
     ``disturbance_gain`` (in [0, 1]) is not a cost weight but the filter gain of the
     disturbance estimate (``update_disturbance``; 0: off, the nominal model alone) and
     ``disturbance_lateral`` / ``disturbance_yaw`` (0 or 1) its channels.
+    ``slip_heading`` (0 or 1, not a weight either): the heading reference turned by the
+    model's steady rear slip (``heading_reference``).
     """
 
     q_pos: float = _S.q_pos
@@ -92,6 +95,7 @@ class MPCWeights(NamedTuple):
     disturbance_gain: float = _S.disturbance_gain
     disturbance_lateral: float = _S.disturbance_lateral
     disturbance_yaw: float = _S.disturbance_yaw
+    slip_heading: float = _S.mpc_slip_heading
 
 
 class MPCState(NamedTuple):
@@ -120,6 +124,17 @@ def unwrap_heading(theta_ref, theta0):
     first = theta0 + _wrap(theta_ref[0] - theta0)
     steps = _wrap(jnp.diff(theta_ref))
     return jnp.concatenate([first[None], first + jnp.cumsum(steps)])
+
+
+def heading_reference(ref_h: RefPoint, theta0, vehicle: VehicleParams, on):
+    """The heading (N,) the car's body must have along the horizon reference: the path's
+    heading, unwrapped from theta0, plus (``on`` = 1) the rear axle's steady slip angle
+    ``alpha_r = k_r v^2 kappa`` of the model (``vehicle.ks_dynamics``). Why: a car with
+    tyres moves along its path with the body yawed into the turn by ``alpha_r`` (0.14 rad
+    at 8 m/s^2 on mu 1.1); a heading cost on the path's tangent alone fights the slip the
+    model predicts (measured: 0.1-0.5 points of lap time at the end of 15 laps)."""
+    alpha_r = vehicle.slip_rear / vehicle.g * ref_h.speed ** 2 * ref_h.curvature
+    return unwrap_heading(ref_h.heading, theta0) + on * alpha_r
 
 
 def _bounds(vehicle: VehicleParams, dtype):
@@ -198,7 +213,7 @@ def _cost(X, U, u_prev, p_ref, th_ref, v_ref, w, vehicle):
 def ocp_cost(x0, U, u_prev, ref_h: RefPoint, w: MPCWeights, vehicle: VehicleParams, dt, d=None):
     """The OCP objective for inputs U (N, 2) from x0 (5,) with horizon reference ref_h (N,): a scalar."""
     X = rollout(x0, U, vehicle, dt, d)
-    th = unwrap_heading(ref_h.heading, x0[2])
+    th = heading_reference(ref_h, x0[2], vehicle, w.slip_heading)
     return _cost(X, U, u_prev, ref_h.xy, th, ref_h.speed, w, vehicle)
 
 
@@ -275,7 +290,7 @@ def solve(x0, U, u_prev, ref_h: RefPoint, w: MPCWeights, vehicle: VehicleParams,
     dt = config.dt
     lo, hi = _bounds(vehicle, U.dtype)
     U = jnp.clip(U, lo, hi)
-    th_ref = unwrap_heading(ref_h.heading, x0[2])
+    th_ref = heading_reference(ref_h, x0[2], vehicle, w.slip_heading)
     alphas = jnp.array(config.alphas, U.dtype)
     cost = lambda X, Uc: _cost(X, Uc, u_prev, ref_h.xy, th_ref, ref_h.speed, w, vehicle)  # noqa: E731
     d = jnp.zeros(2, U.dtype) if d is None else jnp.asarray(d, U.dtype)

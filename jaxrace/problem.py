@@ -133,7 +133,8 @@ def mpc_weights(config: Config) -> MPCWeights:
     return MPCWeights(q_pos=s.q_pos, q_head=s.q_head, q_v=s.q_v, r_da=s.r_da, r_ddd=s.r_ddd,
                       r_a=s.r_a, r_dd=s.r_dd, w_bound=s.w_bound,
                       disturbance_gain=s.disturbance_gain,
-                      disturbance_lateral=s.disturbance_lateral, disturbance_yaw=s.disturbance_yaw)
+                      disturbance_lateral=s.disturbance_lateral, disturbance_yaw=s.disturbance_yaw,
+                      slip_heading=s.mpc_slip_heading)
 
 
 def sim_settings(config: Config, n_steps: int) -> SimSettings:

@@ -251,6 +251,32 @@ def test_slip_aware_ks_model_predicts_the_st_rear_axle_in_steady_cornering():
                                                         1.0, 1.0])))
 
 
+def test_mpc_heading_reference_has_the_st_cars_rear_slip_in_steady_cornering():
+    # mpc.heading_reference turns the path's heading by the model's rear slip k_r v^2 kappa:
+    # against the ST plant settled on a circle, the body's yaw minus the rear axle's direction
+    # of travel (the plain tangent heading is off by the whole angle, 0.03-0.11 rad here)
+    from jaxrace.mpc import MPCWeights, heading_reference
+    from jaxrace.reference import RefPoint
+    model = VehicleParams(lf=P.lf, lr=P.lr, slip_front=1.0 / (P.mu * P.C_Sf),
+                          slip_rear=1.0 / (P.mu * P.C_Sr))
+    assert MPCWeights().slip_heading == 1.0
+    for v_rear, delta in [(3.0, 0.1), (5.0, 0.1), (7.0, 0.05)]:
+        x7 = from_kinematic(jnp.array([0.0, 0.0, 0.0, delta, v_rear]), P)
+        xs, _ = _rollout("st", 400, 0.01)(x7, jnp.zeros(2))
+        r, beta, v, psi = float(xs[5]), float(xs[6]), float(xs[3]), float(xs[4])
+        along, across = v * math.cos(beta), v * math.sin(beta) - P.lr * r   # rear axle, body frame
+        travel = psi + math.atan2(across, along)
+        speed = math.hypot(along, across)
+        ref = RefPoint(xy=jnp.zeros((1, 2)), heading=jnp.array([travel]), speed=jnp.array([speed]),
+                       curvature=jnp.array([r / speed]), a_par=jnp.zeros(1))
+        turned = float(heading_reference(ref, psi, model, 1.0)[0])
+        assert turned - travel == pytest.approx(psi - travel, rel=3e-2)
+        assert psi - travel > 0.03
+        assert float(heading_reference(ref, psi, model, 0.0)[0]) == pytest.approx(travel)
+        # the kinematic model (no slip) keeps the tangent
+        assert float(heading_reference(ref, psi, VehicleParams(), 1.0)[0]) == pytest.approx(travel)
+
+
 def test_low_speed_circle_has_the_kinematic_radius():
     # below v_kin the kinematic branch: the rear axle runs on a circle of radius L / tan(delta)
     v, delta = 0.3, 0.3
