@@ -159,8 +159,13 @@ class AdaptConfig:
         a patch of low grip is capped after the first lap through it (0: off, the
         default). Measured with two 0.22 patches (3 maps x 3 seeds, 15 laps) it reads the
         patches right but does not prevent their crashes (the same 4 per run on Operngasse_9
-        and levine, 2 on f1_aut) and ends 0.4 to 3 points slower: the MPC still predicts
-        the slip of the lap's friction there, 5 times too little.
+        and levine, 2 on f1_aut) and ends 0.4 to 3 points slower. Giving the MPC's model
+        the true friction at each horizon stage as well (an oracle test, 2026-12-17) made
+        every lap crash on four of five maps: the patches' crashes are not the MPC's model.
+      friction_start: after the first lap whose tyres were identified, every cell the blame
+        left at or above the prior starts at this fraction of that friction circle
+        (``loop.start_at_friction``; 0: off). The progressive step alone climbs a few per
+        cent a lap.
       error_point: the tracking error the feedback reads: "rear" (the paper's ``e_hat``, the
         rear axle's distance from the reference) or "footprint" (how far the car's
         rectangle reaches beyond its band around the reference, ``feedback.footprint_error``).
@@ -197,6 +202,7 @@ class AdaptConfig:
     identify_slip: bool = True
     friction_cap: bool = True
     local_friction: float = 0.0
+    friction_start: float = 0.0
     error_point: str = "rear"
     conservative: str = "slide"
     grip_window: float = 0.5

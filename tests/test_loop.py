@@ -274,6 +274,45 @@ def test_friction_cap_puts_every_cell_inside_the_identified_friction_circle(setu
     np.testing.assert_array_equal(np.asarray(same.M), np.asarray(cmap.M))
 
 
+@pytest.mark.parametrize("limits,split", [("ellipse", False), ("box", False), ("ellipse", True)])
+def test_friction_start_raises_the_unlowered_cells_to_a_share_of_the_circle(setup, limits, split):
+    """``adapt.friction_start``: after the first fitted lap every cell at or above the prior
+    (M >= 1) grants ``friction_start`` of the circle mu g at its largest reach (the
+    ellipse's larger semi-axis, the box's corner, each channel by its own semi-axis), cells
+    the blame lowered (M < 1) or already beyond keep M; on a later lap, without a fit, or
+    with the option off nothing changes."""
+    from jaxrace.constraint_map import split_map
+    track, config, problem, state = setup
+    cfg = dataclasses.replace(config, vehicle=dataclasses.replace(config.vehicle, limits=limits),
+                              adapt=dataclasses.replace(config.adapt, friction_start=0.9))
+    p = dataclasses.replace(problem, config=cfg)
+    cmap = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), p.cmap)
+    cmap = split_map(cmap) if split else cmap
+    rng = np.random.default_rng(1)
+    M = rng.uniform(0.5, 1.8, cmap.M.shape)
+    cmap = cmap._replace(M=jnp.asarray(M), M_perp=jnp.asarray(M[::-1].copy()) if split else None)
+    mu, yes = jnp.asarray(1.1), jnp.asarray(True)
+    started = loop.start_at_friction(p, cmap, mu, yes, yes)
+    A, B = float(cmap.a_par_nominal), float(cmap.a_perp_nominal)
+    channels = [(M, np.asarray(started.M), A)]
+    if split:
+        channels.append((M[::-1], np.asarray(started.M_perp), B))
+    else:
+        channels = [(M, np.asarray(started.M), np.hypot(A, B) if limits == "box" else max(A, B))]
+    for before, after, reach in channels:
+        start = 0.9 * 1.1 * 9.81 / reach
+        raised = (before >= 1.0) & (before < start)
+        assert raised.sum() > 10 and (~raised).sum() > 10
+        np.testing.assert_allclose(after[raised] * reach, 0.9 * 1.1 * 9.81, rtol=1e-12)
+        np.testing.assert_array_equal(after[~raised], before[~raised])
+    no = jnp.asarray(False)
+    for args in ((mu, yes, no), (mu, no, yes)):
+        np.testing.assert_array_equal(np.asarray(loop.start_at_friction(p, cmap, *args).M), M)
+    off = dataclasses.replace(p, config=dataclasses.replace(
+        cfg, adapt=dataclasses.replace(cfg.adapt, friction_start=0.0)))
+    np.testing.assert_array_equal(np.asarray(loop.start_at_friction(off, cmap, mu, yes, yes).M), M)
+
+
 def test_local_friction_caps_the_nodes_near_a_patch_only(setup):
     """``adapt.local_friction``: samples whose rolling tyre reading is below that fraction of
     the lap's mu lower the nodes within ``radius`` of their CoG to their own circle; a node

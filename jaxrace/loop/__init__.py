@@ -10,7 +10,8 @@
    a new constraint map (one channel, or two for ``adapt.limit_map = "split"``); after a
    lap that failed anywhere (a conservative error) the progressive gain is multiplied by
    ``failure_backoff``; with ``adapt.friction_cap`` no cell grants more than the identified
-   tyres' friction circle (``cap_to_friction``);
+   tyres' friction circle (``cap_to_friction``), and after the first lap every cell starts
+   at ``adapt.friction_start`` of it (``start_at_friction``);
 3. **replan**: CMA-ES continues *warm* on the new map (same mean, covariance and step
    size), followed by the gradient polish.
 
@@ -26,3 +27,4 @@ from jaxrace.loop.lap_step import (LapRecord, Learned, LoopGains, LoopState, _ob
                                    arc_length_of, batch_step, cap_to_friction, drive, init_state, learn,
                                    loop_gains, planning_map, reference_of, replan, state_map,
                                    step, step_jit)
+from jaxrace.loop.tyres import start_at_friction  # noqa: F401

@@ -6,15 +6,15 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxrace import cmaes, feedback, nurbs, sim, timing, tyre_identification
+from jaxrace import cmaes, feedback, nurbs, sim, timing
 from jaxrace.constraint_map import ConstraintMap, lateral_scale_at, scale_at, split_map
-from jaxrace.feedback import FeedbackParams, window_halfwidth
-from jaxrace.grid import Grid, min_near
+from jaxrace.feedback import FeedbackParams
+from jaxrace.grid import Grid
+from jaxrace.loop.tyres import cap_to_friction, next_slip_mu, slip_on, start_at_friction, tyre_readings
 from jaxrace.optimize import polish_per_stage, polish_stages
-from jaxrace.problem import (RacelineProblem, feedback_params, map_limits, mpc_slip, mpc_weights,
-                             plant_params, sim_settings, slip_at, vehicle_params, wide_dtype)
+from jaxrace.problem import (RacelineProblem, feedback_params, map_limits, mpc_weights, plant_params,
+                             sim_settings, slip_at, vehicle_params, wide_dtype)
 from jaxrace.reference import Reference, reference_from_derivatives
-from jaxrace.vehicle import G
 
 
 class LoopGains(NamedTuple):
@@ -307,71 +307,6 @@ def replan(problem: RacelineProblem, theta, cma_state: cmaes.CMAState, plan: Con
     return best, state, history
 
 
-def _slip_on(problem: RacelineProblem) -> bool:
-    """The MPC's model has tyre slip (a dynamic plant with ``sim.mpc_slip_mu > 0``)."""
-    return mpc_slip(problem.config)["slip_rear"] > 0
-
-
-def _tyre_readings(problem: RacelineProblem, lap: sim.LapResult, dt):
-    """The lap's ``tyre_identification.TyreReadings``; the last ``CRASH_CUT`` seconds before
-    a crash left out (the car sliding into the wall, out of control: large angles, a spin)."""
-    s = problem.config.sim
-    period = s.dt * s.substeps
-    j = jnp.arange(lap.valid.shape[0])
-    cut = max(int(round(tyre_identification.CRASH_CUT / period)), 1)
-    steady = lap.valid & ~(lap.crashed & (j > lap.crash_index - cut))
-    return tyre_identification.rear_tyre_readings(jnp.asarray(lap.states, dt), steady, period,
-                                                  plant_params(problem.config))
-
-
-def _next_slip_mu(problem: RacelineProblem, readings, slip_mu):
-    """(mu, fitted): friction of the MPC's slip model for the next lap, refit to this lap's
-    tyre readings (``tyre_identification.fit_readings``) with ``adapt.identify_slip``, else
-    unchanged; whether this lap gave a fit."""
-    if not (problem.config.adapt.identify_slip and _slip_on(problem)):
-        return slip_mu, jnp.asarray(False)
-    fit = tyre_identification.fit_readings(readings, slip_mu)
-    return fit.mu.astype(slip_mu.dtype), fit.fitted
-
-
-def cap_to_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
-                    readings=None) -> ConstraintMap:
-    """The map with no limit beyond the friction circle ``mu g`` of the identified tyres
-    (``adapt.friction_cap``; ``fitted``: only after a lap that gave a fit).
-
-    The ellipse ``(a_par / M A)^2 + (a_perp / M B)^2 <= 1`` lies inside the circle of radius
-    ``mu g`` iff ``M max(A, B) <= mu g`` (the box's corner: ``M sqrt(A^2 + B^2) <= mu g``); a
-    split map caps each channel by its own semi-axis. Why: under uniform low grip every
-    corner of the static plan is beyond the tyres, and the blame lowers only the one that
-    failed; the next lap then fails at the next corner, and so on. The cap lowers all of them
-    after the first failure, from what the car measured of its own tyres (the friction is
-    still never told). With ``readings`` (the lap's ``TyreReadings``) and
-    ``adapt.local_friction``, the nodes near samples that read less than that fraction of
-    ``mu`` get the circle of their own reading (``tyre_identification.local_mu``)."""
-    a = problem.config.adapt
-    if not (a.friction_cap and a.identify_slip and _slip_on(problem)):
-        return cmap
-    A, B = cmap.a_par_nominal.astype(mu.dtype), cmap.a_perp_nominal.astype(mu.dtype)
-    reach = jnp.maximum(A, B) if problem.combined else jnp.sqrt(A * A + B * B)
-    grip, patch = mu * G, None
-    if readings is not None and a.local_friction > 0:
-        local, known = tyre_identification.local_mu(readings)
-        patch = fitted & known & (local < a.local_friction * mu)
-        local_grip = local.astype(mu.dtype) * G
-        halfwidth = window_halfwidth(a.radius, a.map_resolution)
-
-    def capped(M, semi_axis):
-        M = jnp.where(fitted, jnp.minimum(M, grip / semi_axis), M)
-        if patch is None:
-            return M
-        return min_near(M, cmap.origin, cmap.resolution, readings.cg.astype(mu.dtype),
-                        local_grip / semi_axis, patch, a.radius, halfwidth)
-
-    if cmap.split:
-        return cmap._replace(M=capped(cmap.M, A), M_perp=capped(cmap.M_perp, B))
-    return cmap._replace(M=capped(cmap.M, reach))
-
-
 def _observed_range(cmap: ConstraintMap, V0: float):
     """(min, max) of M over the cells an update has touched (their V left V0), else of all M;
     over both channels of a split map."""
@@ -403,11 +338,12 @@ def step(problem: RacelineProblem, state: LoopState, friction: Grid):
     ref = reference_of(problem, state.theta, planning_map(cmap, g.explore))
     lap = drive(problem, ref, friction, jax.random.fold_in(jax.random.PRNGKey(state.seed), lap_no),
                 state.mpc_slip_mu)
-    readings = _tyre_readings(problem, lap, state.mpc_slip_mu.dtype)
-    slip_mu, fitted = _next_slip_mu(problem, readings, state.mpc_slip_mu)
+    readings = tyre_readings(problem, lap, state.mpc_slip_mu.dtype)
+    slip_mu, fitted = next_slip_mu(problem, readings, state.mpc_slip_mu)
     fb = g.feedback._replace(w_plus=g.feedback.w_plus * state.progress_scale)
     learned = learn(problem, cmap, ref, lap, fb)
-    learned = learned._replace(cmap=cap_to_friction(problem, learned.cmap, slip_mu, fitted, readings))
+    started = start_at_friction(problem, learned.cmap, slip_mu, fitted, lap_no == 1)
+    learned = learned._replace(cmap=cap_to_friction(problem, started, slip_mu, fitted, readings))
     scale = jnp.where(learned.failed, state.progress_scale * g.failure_backoff, state.progress_scale)
     key = jax.random.fold_in(jax.random.PRNGKey(state.seed + lap_no), 0)
     theta, cma, history = replan(problem, state.theta, state.cma,
@@ -424,7 +360,7 @@ def step(problem: RacelineProblem, state: LoopState, friction: Grid):
         crashed=lap.crashed, spun=lap.spun, failed=learned.failed, map_min=lo, map_max=hi,
         cells_updated=learned.cells_updated, generations=generations,
         path=lap.states[:, :2], valid=lap.valid, reference=ref.xy, history=history,
-        mpc_slip_mu=state.mpc_slip_mu if _slip_on(problem) else jnp.zeros_like(state.mpc_slip_mu))
+        mpc_slip_mu=state.mpc_slip_mu if slip_on(problem) else jnp.zeros_like(state.mpc_slip_mu))
     new = LoopState(theta=theta, cma=cma, M=learned.cmap.M, V=learned.cmap.V, progress_scale=scale,
                     lap=lap_no, generations=generations, seed=state.seed, gains=g,
                     M_perp=learned.cmap.M_perp, V_perp=learned.cmap.V_perp, mpc_slip_mu=slip_mu)

@@ -1,0 +1,108 @@
+"""The loop's tyres: the MPC's slip model refit to each lap's readings, and the map held to
+(and started at) the friction circle those readings give (``jaxrace.tyre_identification``)."""
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from jaxrace import sim, tyre_identification
+from jaxrace.constraint_map import ConstraintMap
+from jaxrace.feedback import window_halfwidth
+from jaxrace.grid import min_near
+from jaxrace.problem import RacelineProblem, mpc_slip, plant_params
+from jaxrace.vehicle import G
+
+
+def slip_on(problem: RacelineProblem) -> bool:
+    """The MPC's model has tyre slip (a dynamic plant with ``sim.mpc_slip_mu > 0``)."""
+    return mpc_slip(problem.config)["slip_rear"] > 0
+
+
+def tyre_readings(problem: RacelineProblem, lap: sim.LapResult, dt):
+    """The lap's ``tyre_identification.TyreReadings``; the last ``CRASH_CUT`` seconds before
+    a crash left out (the car sliding into the wall, out of control: large angles, a spin)."""
+    s = problem.config.sim
+    period = s.dt * s.substeps
+    j = jnp.arange(lap.valid.shape[0])
+    cut = max(int(round(tyre_identification.CRASH_CUT / period)), 1)
+    steady = lap.valid & ~(lap.crashed & (j > lap.crash_index - cut))
+    return tyre_identification.rear_tyre_readings(jnp.asarray(lap.states, dt), steady, period,
+                                                  plant_params(problem.config))
+
+
+def next_slip_mu(problem: RacelineProblem, readings, slip_mu):
+    """(mu, fitted): friction of the MPC's slip model for the next lap, refit to this lap's
+    tyre readings (``tyre_identification.fit_readings``) with ``adapt.identify_slip``, else
+    unchanged; whether this lap gave a fit."""
+    if not (problem.config.adapt.identify_slip and slip_on(problem)):
+        return slip_mu, jnp.asarray(False)
+    fit = tyre_identification.fit_readings(readings, slip_mu)
+    return fit.mu.astype(slip_mu.dtype), fit.fitted
+
+
+def cap_to_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
+                    readings=None) -> ConstraintMap:
+    """The map with no limit beyond the friction circle ``mu g`` of the identified tyres
+    (``adapt.friction_cap``; ``fitted``: only after a lap that gave a fit).
+
+    The ellipse ``(a_par / M A)^2 + (a_perp / M B)^2 <= 1`` lies inside the circle of radius
+    ``mu g`` iff ``M max(A, B) <= mu g`` (the box's corner: ``M sqrt(A^2 + B^2) <= mu g``); a
+    split map caps each channel by its own semi-axis. Why: under uniform low grip every
+    corner of the static plan is beyond the tyres, and the blame lowers only the one that
+    failed; the next lap then fails at the next corner, and so on. The cap lowers all of them
+    after the first failure, from what the car measured of its own tyres (the friction is
+    still never told). With ``readings`` (the lap's ``TyreReadings``) and
+    ``adapt.local_friction``, the nodes near samples that read less than that fraction of
+    ``mu`` get the circle of their own reading (``tyre_identification.local_mu``)."""
+    a = problem.config.adapt
+    if not (a.friction_cap and a.identify_slip and slip_on(problem)):
+        return cmap
+    A, B, reach = _reach(problem, cmap, mu.dtype)
+    grip, patch = mu * G, None
+    if readings is not None and a.local_friction > 0:
+        local, known = tyre_identification.local_mu(readings)
+        patch = fitted & known & (local < a.local_friction * mu)
+        local_grip = local.astype(mu.dtype) * G
+        halfwidth = window_halfwidth(a.radius, a.map_resolution)
+
+    def capped(M, semi_axis):
+        M = jnp.where(fitted, jnp.minimum(M, grip / semi_axis), M)
+        if patch is None:
+            return M
+        return min_near(M, cmap.origin, cmap.resolution, readings.cg.astype(mu.dtype),
+                        local_grip / semi_axis, patch, a.radius, halfwidth)
+
+    if cmap.split:
+        return cmap._replace(M=capped(cmap.M, A), M_perp=capped(cmap.M_perp, B))
+    return cmap._replace(M=capped(cmap.M, reach))
+
+
+def _reach(problem: RacelineProblem, cmap: ConstraintMap, dtype):
+    """(A, B, reach): the map's nominal semi-axes and the largest acceleration M = 1 grants
+    [m/s^2] (the ellipse's larger semi-axis, the box's corner)."""
+    A, B = cmap.a_par_nominal.astype(dtype), cmap.a_perp_nominal.astype(dtype)
+    return A, B, (jnp.maximum(A, B) if problem.combined else jnp.sqrt(A * A + B * B))
+
+
+def start_at_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
+                      first) -> ConstraintMap:
+    """After the first lap (``first``) that gave a fit, every cell the blame left at or above
+    the prior (M >= 1) starts at ``adapt.friction_start`` of the identified friction circle
+    ``mu g`` where that is higher (each channel of a split map by its own semi-axis).
+
+    Why: the progressive step raises M by a few per cent a lap (``w_plus``), so at high grip
+    the loop was still 10 % above the OCP after 15 laps with every lap faster than the one
+    before; the tyres were read within 1-2 % on the first lap. Cells the first lap's
+    failures lowered keep their value, and the blame goes on from the new start."""
+    a = problem.config.adapt
+    if not (a.friction_start > 0 and a.identify_slip and slip_on(problem)):
+        return cmap
+    A, B, reach = _reach(problem, cmap, mu.dtype)
+    go = first & fitted
+
+    def raised(M, semi_axis):
+        start = a.friction_start * mu * G / semi_axis
+        return jnp.where(go & (M >= 1.0), jnp.maximum(M, start), M)
+
+    if cmap.split:
+        return cmap._replace(M=raised(cmap.M, A), M_perp=raised(cmap.M_perp, B))
+    return cmap._replace(M=raised(cmap.M, reach))
