@@ -166,6 +166,8 @@ class AdaptConfig:
         left at or above the prior starts at this fraction of that friction circle
         (``loop.start_at_friction``; 0: off). The progressive step alone climbs a few per
         cent a lap.
+      crash_cut: the tyre readings leave out this much of a lap before a crash [s] (the
+        slide into the wall).
       error_point: the tracking error the feedback reads: "rear" (the paper's ``e_hat``, the
         rear axle's distance from the reference) or "footprint" (how far the car's
         rectangle reaches beyond its band around the reference, ``feedback.footprint_error``).
@@ -203,6 +205,7 @@ class AdaptConfig:
     friction_cap: bool = True
     local_friction: float = 0.0
     friction_start: float = 0.0
+    crash_cut: float = 0.5
     error_point: str = "rear"
     conservative: str = "slide"
     grip_window: float = 0.5

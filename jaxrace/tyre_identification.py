@@ -44,8 +44,6 @@ A_Y_MIN = 1.5
 V_MIN = 1.5
 #: Fewer usable samples than this in a lap: no estimate (the model keeps its friction).
 MIN_SAMPLES = 20
-#: The loop leaves out this much of a lap before a crash [s] (the slide into the wall).
-CRASH_CUT = 0.5
 #: The estimate is clipped to this range of mu [-].
 MU_RANGE = (0.1, 2.0)
 

@@ -18,12 +18,13 @@ def slip_on(problem: RacelineProblem) -> bool:
 
 
 def tyre_readings(problem: RacelineProblem, lap: sim.LapResult, dt):
-    """The lap's ``tyre_identification.TyreReadings``; the last ``CRASH_CUT`` seconds before
-    a crash left out (the car sliding into the wall, out of control: large angles, a spin)."""
+    """The lap's ``tyre_identification.TyreReadings``; the last ``adapt.crash_cut`` seconds
+    before a crash left out (the car sliding into the wall, out of control: large angles, a
+    spin)."""
     s = problem.config.sim
     period = s.dt * s.substeps
     j = jnp.arange(lap.valid.shape[0])
-    cut = max(int(round(tyre_identification.CRASH_CUT / period)), 1)
+    cut = max(int(round(problem.config.adapt.crash_cut / period)), 1)
     steady = lap.valid & ~(lap.crashed & (j > lap.crash_index - cut))
     return tyre_identification.rear_tyre_readings(jnp.asarray(lap.states, dt), steady, period,
                                                   plant_params(problem.config))
