@@ -153,6 +153,7 @@ class AdaptConfig:
         fails at the next one: f1_aut crashed 5 times in 15 laps without the cap, once with
         it (kidney 9 and 4); it costs speed there (1.7 % -> 6.5 % above the OCP) and nothing
         at high grip or with the two patches.
+      cap_share: the cap grants this share of the friction circle (1: the circle itself).
       local_friction: with ``friction_cap``, where the tyres read (``tyre_identification.
         local_mu``, a quarter second's rolling median) below this fraction of the lap's
         friction, the map nodes within ``radius`` of the car get that friction circle too:
@@ -203,6 +204,7 @@ class AdaptConfig:
     limit_map: str = "single"
     identify_slip: bool = True
     friction_cap: bool = True
+    cap_share: float = 1.0
     local_friction: float = 0.0
     friction_start: float = 0.0
     crash_cut: float = 0.5

@@ -272,6 +272,14 @@ def test_friction_cap_puts_every_cell_inside_the_identified_friction_circle(setu
         np.testing.assert_array_equal(m_par[inside], np.asarray(M)[inside])
     same = loop.cap_to_friction(p, cmap, mu, jnp.asarray(False))
     np.testing.assert_array_equal(np.asarray(same.M), np.asarray(cmap.M))
+    # adapt.cap_share scales the circle: every capped factor by exactly that share
+    shared = dataclasses.replace(p, config=dataclasses.replace(
+        cfg, adapt=dataclasses.replace(cfg.adapt, cap_share=0.9)))
+    low = np.asarray(loop.cap_to_friction(shared, cmap, mu * 0.9, jnp.asarray(True)).M)
+    np.testing.assert_allclose(np.asarray(loop.cap_to_friction(shared, cmap, mu, jnp.asarray(True)).M),
+                               np.asarray(loop.cap_to_friction(p, cmap, mu * 0.9, jnp.asarray(True)).M),
+                               rtol=1e-12)
+    assert low.max() < m_par.max()
 
 
 @pytest.mark.parametrize("limits,split", [("ellipse", False), ("box", False), ("ellipse", True)])

@@ -53,16 +53,17 @@ def cap_to_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
     after the first failure, from what the car measured of its own tyres (the friction is
     still never told). With ``readings`` (the lap's ``TyreReadings``) and
     ``adapt.local_friction``, the nodes near samples that read less than that fraction of
-    ``mu`` get the circle of their own reading (``tyre_identification.local_mu``)."""
+    ``mu`` get the circle of their own reading (``tyre_identification.local_mu``). Every
+    circle is scaled by ``adapt.cap_share`` (1: the circle itself)."""
     a = problem.config.adapt
     if not (a.friction_cap and a.identify_slip and slip_on(problem)):
         return cmap
     A, B, reach = _reach(problem, cmap, mu.dtype)
-    grip, patch = mu * G, None
+    grip, patch = a.cap_share * mu * G, None
     if readings is not None and a.local_friction > 0:
         local, known = tyre_identification.local_mu(readings)
         patch = fitted & known & (local < a.local_friction * mu)
-        local_grip = local.astype(mu.dtype) * G
+        local_grip = a.cap_share * local.astype(mu.dtype) * G
         halfwidth = window_halfwidth(a.radius, a.map_resolution)
 
     def capped(M, semi_axis):
