@@ -153,22 +153,28 @@ class AdaptConfig:
         fails at the next one: f1_aut crashed 5 times in 15 laps without the cap, once with
         it (kidney 9 and 4); it costs speed there (1.7 % -> 6.5 % above the OCP) and nothing
         at high grip or with the two patches.
-      cap_share: the cap grants this share of the friction circle (1: the circle itself).
+      cap_share: the cap grants this share of the friction circle (1: the circle itself;
+        0.9 cost 3-5 points of lap time at every grip and removed no crash, 5 maps x 2 seeds).
       local_friction: with ``friction_cap``, where the tyres read (``tyre_identification.
         local_mu``, a quarter second's rolling median) below this fraction of the lap's
         friction, the map nodes within ``radius`` of the car get that friction circle too:
-        a patch of low grip is capped after the first lap through it (0: off, the
-        default). Measured with two 0.22 patches (3 maps x 3 seeds, 15 laps) it reads the
-        patches right but does not prevent their crashes (the same 4 per run on Operngasse_9
-        and levine, 2 on f1_aut) and ends 0.4 to 3 points slower. Giving the MPC's model
-        the true friction at each horizon stage as well (an oracle test, 2026-12-17) made
-        every lap crash on four of five maps: the patches' crashes are not the MPC's model.
-      friction_start: after the first lap whose tyres were identified, every cell the blame
-        left at or above the prior starts at this fraction of that friction circle
-        (``loop.start_at_friction``; 0: off). The progressive step alone climbs a few per
-        cent a lap.
+        a patch of low grip is capped after the first lap through it (0: off). With
+        ``crash_cut`` 0.1 s it halves the crashes in the two 0.22 patches (5 maps x 2 seeds x
+        15 laps: 27 in 150 laps against 66 in 225 without, 2-5 per run). With the old 0.5 s
+        cut it read the patches only where the car survived them for half a second. Giving
+        the MPC's model the true friction at each horizon stage as well (an oracle test,
+        2026-12-17) made every lap crash on four of five maps: the patches' crashes are not
+        the MPC's model.
+      friction_start: after the first lap whose tyres were identified, if it did not crash,
+        every cell the blame left at or above the prior starts at this fraction of that
+        friction circle (``loop.start_at_friction``; 0: off, the paper). The progressive
+        step alone climbs a few per cent a lap: at mu 1.1 the loop ended 1.6-11.9 % above the
+        OCP after 15 laps; from 0.8 of the circle -3.4 to +7.9 % with one crash in 225 laps
+        (0.9: -4.4 to +6.6 %, but 9 crashes, 8 of them on wall1).
       crash_cut: the tyre readings leave out this much of a lap before a crash [s] (the
-        slide into the wall).
+        last moments against the wall). The force balance reads a sliding car right: 0.5 s
+        left out the whole patch on maps where the car crashed within half a second of
+        entering it.
       error_point: the tracking error the feedback reads: "rear" (the paper's ``e_hat``, the
         rear axle's distance from the reference) or "footprint" (how far the car's
         rectangle reaches beyond its band around the reference, ``feedback.footprint_error``).
@@ -205,9 +211,9 @@ class AdaptConfig:
     identify_slip: bool = True
     friction_cap: bool = True
     cap_share: float = 1.0
-    local_friction: float = 0.0
-    friction_start: float = 0.0
-    crash_cut: float = 0.5
+    local_friction: float = 0.7
+    friction_start: float = 0.8
+    crash_cut: float = 0.1
     error_point: str = "rear"
     conservative: str = "slide"
     grip_window: float = 0.5

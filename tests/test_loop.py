@@ -53,13 +53,18 @@ def test_low_grip_lowers_the_map_where_the_car_slid(setup):
 
 
 def test_high_grip_raises_the_map(setup):
-    """Grip of 1.05 g: tracking stays tight, the map rises and the plan gets faster."""
+    """Grip of 1.05 g: the static line tracks tight, the map rises and the plan gets faster
+    without a crash (lap 2, started at 0.8 of the fitted circle, tracks at about ``e_th``)."""
     track, config, problem, state = setup
     new, laps = loop.run(problem, state, friction(track, 1.05), 2)
-    assert all(not r.crashed and r.max_e_hat < config.adapt.e_th for r in laps)
+    assert not any(r.crashed for r in laps)
+    assert laps[0].max_e_hat < config.adapt.e_th and not laps[0].failed
+    assert laps[1].max_e_hat < 1.5 * config.adapt.e_th
     assert laps[0].map_max > 1.0
-    assert laps[1].planned_lap_time < laps[0].planned_lap_time
-    assert float(new.progress_scale) == 1.0   # clean laps leave the progressive gain alone
+    assert laps[1].planned_lap_time < 0.95 * laps[0].planned_lap_time
+    # every failed lap (an error beyond e_th) multiplied the progressive gain by the backoff
+    failures = sum(bool(r.failed) for r in laps)
+    assert float(new.progress_scale) == config.adapt.failure_backoff ** failures
     assert int(new.lap) == 2
     assert int(new.generations) == int(state.generations) + 2 * config.adapt.generations_per_lap
 
@@ -238,6 +243,18 @@ def test_the_loop_fits_the_mpc_tyres_to_the_lap_it_drove(setup, mu):
     new, laps = loop.run(problem, state, friction(track, mu), 1)
     assert laps[0].mpc_slip_mu == pytest.approx(config.sim.mpc_slip_mu)
     assert float(new.mpc_slip_mu) == pytest.approx(mu, rel=0.06)
+    # adapt.friction_start (default 0.8): after this clean first lap no unlowered cell grants
+    # less than that share of the fitted circle, and none more than the circle (the cap)
+    assert not laps[0].crashed and config.adapt.friction_start == 0.8
+    cmap = loop.state_map(problem, new)
+    A, B = float(cmap.a_par_nominal), float(cmap.a_perp_nominal)
+    reach = max(A, B) if problem.combined else np.hypot(A, B)
+    circle = float(new.mpc_slip_mu) * 9.81 / reach
+    M = np.asarray(new.M)
+    kept = (M >= 1.0) & np.asarray(problem.geometry.node_in_corridor)
+    assert kept.sum() > 100
+    assert M[kept].min() >= max(1.0, 0.8 * circle) * (1 - 1e-9)
+    assert M.max() <= circle * (1 + 1e-9)
 
 
 @pytest.mark.parametrize("limits,split", [("ellipse", False), ("box", False), ("ellipse", True)])
@@ -284,8 +301,8 @@ def test_friction_cap_puts_every_cell_inside_the_identified_friction_circle(setu
 
 @pytest.mark.parametrize("limits,split", [("ellipse", False), ("box", False), ("ellipse", True)])
 def test_friction_start_raises_the_unlowered_cells_to_a_share_of_the_circle(setup, limits, split):
-    """``adapt.friction_start``: after the first fitted lap every cell at or above the prior
-    (M >= 1) grants ``friction_start`` of the circle mu g at its largest reach (the
+    """``adapt.friction_start``: after the first fitted lap every corridor cell at or above
+    the prior (M >= 1) grants ``friction_start`` of the circle mu g at its largest reach (the
     ellipse's larger semi-axis, the box's corner, each channel by its own semi-axis), cells
     the blame lowered (M < 1) or already beyond keep M; on a later lap, without a fit, or
     with the option off nothing changes."""
@@ -307,9 +324,11 @@ def test_friction_start_raises_the_unlowered_cells_to_a_share_of_the_circle(setu
         channels.append((M[::-1], np.asarray(started.M_perp), B))
     else:
         channels = [(M, np.asarray(started.M), np.hypot(A, B) if limits == "box" else max(A, B))]
+    corridor = np.asarray(p.geometry.node_in_corridor)
+    assert 0 < corridor.sum() < corridor.size
     for before, after, reach in channels:
         start = 0.9 * 1.1 * 9.81 / reach
-        raised = (before >= 1.0) & (before < start)
+        raised = (before >= 1.0) & (before < start) & corridor     # off the corridor: untouched
         assert raised.sum() > 10 and (~raised).sum() > 10
         np.testing.assert_allclose(after[raised] * reach, 0.9 * 1.1 * 9.81, rtol=1e-12)
         np.testing.assert_array_equal(after[~raised], before[~raised])

@@ -87,19 +87,23 @@ def _reach(problem: RacelineProblem, cmap: ConstraintMap, dtype):
 
 def start_at_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
                       first) -> ConstraintMap:
-    """After the first lap (``first``) that gave a fit, every cell the blame left at or above
-    the prior (M >= 1) starts at ``adapt.friction_start`` of the identified friction circle
-    ``mu g`` where that is higher (each channel of a split map by its own semi-axis).
+    """After the first lap (``first``: the loop passes "lap 1 and no crash") that gave a fit,
+    every cell of the corridor the blame left at or above the prior (M >= 1) starts at
+    ``adapt.friction_start`` of the identified friction circle ``mu g`` where that is higher
+    (each channel of a split map by its own semi-axis).
 
     Why: the progressive step raises M by a few per cent a lap (``w_plus``), so at high grip
     the loop was still 10 % above the OCP after 15 laps with every lap faster than the one
     before; the tyres were read within 1-2 % on the first lap. Cells the first lap's
-    failures lowered keep their value, and the blame goes on from the new start."""
+    failures lowered keep their value, and the blame goes on from the new start. A first lap
+    that crashed says the grip is not the uniform circle the fit reads (two patches: the start
+    raised the second, unseen patch and doubled its crashes), so the loop then starts as the
+    paper does."""
     a = problem.config.adapt
     if not (a.friction_start > 0 and a.identify_slip and slip_on(problem)):
         return cmap
     A, B, reach = _reach(problem, cmap, mu.dtype)
-    go = first & fitted
+    go = first & fitted & problem.geometry.node_in_corridor   # the cells a raceline can reach
 
     def raised(M, semi_axis):
         start = a.friction_start * mu * G / semi_axis
