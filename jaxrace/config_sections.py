@@ -166,7 +166,7 @@ class AdaptConfig:
         2026-12-17) made every lap crash on four of five maps: the patches' crashes are not
         the MPC's model.
       friction_start: after the first lap whose tyres were identified, if it did not crash,
-        every cell the blame left at or above the prior starts at this fraction of that
+        every corridor cell the blame left at or above the prior starts at this fraction of that
         friction circle (``loop.start_at_friction``; 0: off, the paper). The progressive
         step alone climbs a few per cent a lap: at mu 1.1 the loop ended 1.6-11.9 % above the
         OCP after 15 laps; from 0.8 of the circle -3.4 to +7.9 % with one crash in 225 laps

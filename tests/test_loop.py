@@ -319,9 +319,8 @@ def test_friction_start_raises_the_unlowered_cells_to_a_share_of_the_circle(setu
     mu, yes = jnp.asarray(1.1), jnp.asarray(True)
     started = loop.start_at_friction(p, cmap, mu, yes, yes)
     A, B = float(cmap.a_par_nominal), float(cmap.a_perp_nominal)
-    channels = [(M, np.asarray(started.M), A)]
     if split:
-        channels.append((M[::-1], np.asarray(started.M_perp), B))
+        channels = [(M, np.asarray(started.M), A), (M[::-1], np.asarray(started.M_perp), B)]
     else:
         channels = [(M, np.asarray(started.M), np.hypot(A, B) if limits == "box" else max(A, B))]
     corridor = np.asarray(p.geometry.node_in_corridor)

@@ -58,7 +58,6 @@ def cap_to_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
     a = problem.config.adapt
     if not (a.friction_cap and a.identify_slip and slip_on(problem)):
         return cmap
-    A, B, reach = _reach(problem, cmap, mu.dtype)
     grip, patch = a.cap_share * mu * G, None
     if readings is not None and a.local_friction > 0:
         local, known = tyre_identification.local_mu(readings)
@@ -73,16 +72,18 @@ def cap_to_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
         return min_near(M, cmap.origin, cmap.resolution, readings.cg.astype(mu.dtype),
                         local_grip / semi_axis, patch, a.radius, halfwidth)
 
-    if cmap.split:
-        return cmap._replace(M=capped(cmap.M, A), M_perp=capped(cmap.M_perp, B))
-    return cmap._replace(M=capped(cmap.M, reach))
+    return _per_channel(problem, cmap, capped, mu.dtype)
 
 
-def _reach(problem: RacelineProblem, cmap: ConstraintMap, dtype):
-    """(A, B, reach): the map's nominal semi-axes and the largest acceleration M = 1 grants
-    [m/s^2] (the ellipse's larger semi-axis, the box's corner)."""
+def _per_channel(problem: RacelineProblem, cmap: ConstraintMap, update, dtype) -> ConstraintMap:
+    """The map with ``update(M, semi_axis)`` applied to each channel: a split map's M with the
+    longitudinal semi-axis A and M_perp with B; a single map's M with the largest
+    acceleration M = 1 grants [m/s^2] (the ellipse's larger semi-axis, the box's corner)."""
     A, B = cmap.a_par_nominal.astype(dtype), cmap.a_perp_nominal.astype(dtype)
-    return A, B, (jnp.maximum(A, B) if problem.combined else jnp.sqrt(A * A + B * B))
+    if cmap.split:
+        return cmap._replace(M=update(cmap.M, A), M_perp=update(cmap.M_perp, B))
+    reach = jnp.maximum(A, B) if problem.combined else jnp.sqrt(A * A + B * B)
+    return cmap._replace(M=update(cmap.M, reach))
 
 
 def start_at_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
@@ -97,18 +98,15 @@ def start_at_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
     before; the tyres were read within 1-2 % on the first lap. Cells the first lap's
     failures lowered keep their value, and the blame goes on from the new start. A first lap
     that crashed says the grip is not the uniform circle the fit reads (two patches: the start
-    raised the second, unseen patch and doubled its crashes), so the loop then starts as the
-    paper does."""
+    raised the second, unseen patch; a 0.9 start took the crashes from 27 to 40 in 150 laps),
+    so the loop then starts as the paper does."""
     a = problem.config.adapt
     if not (a.friction_start > 0 and a.identify_slip and slip_on(problem)):
         return cmap
-    A, B, reach = _reach(problem, cmap, mu.dtype)
     go = first & fitted & problem.geometry.node_in_corridor   # the cells a raceline can reach
 
     def raised(M, semi_axis):
         start = a.friction_start * mu * G / semi_axis
         return jnp.where(go & (M >= 1.0), jnp.maximum(M, start), M)
 
-    if cmap.split:
-        return cmap._replace(M=raised(cmap.M, A), M_perp=raised(cmap.M_perp, B))
-    return cmap._replace(M=raised(cmap.M, reach))
+    return _per_channel(problem, cmap, raised, mu.dtype)
