@@ -346,8 +346,10 @@ def steady_cornering(x7, kappa, mu, p: PlantParams, model: str, iterations: int 
         return f(with_slip(z), zero, mu, p)[5:7] * jnp.array([p.I / p.m, 1.0], x7.dtype)
 
     def newton(z, _):
-        step = jnp.linalg.solve(jax.jacfwd(residual)(z) + 1e-12 * jnp.eye(2, dtype=z.dtype),
-                                residual(z))
+        # the 2 x 2 Newton step by Cramer's rule: no LAPACK call inside the batched lap
+        (a, b), (c, d) = jax.jacfwd(residual)(z) + 1e-12 * jnp.eye(2, dtype=z.dtype)
+        r = residual(z)
+        step = jnp.stack([d * r[0] - b * r[1], a * r[1] - c * r[0]]) / (a * d - b * c)
         return z - step, None
 
     z, _ = jax.lax.scan(newton, jnp.stack([x7[2], x7[6]]), None, length=iterations)

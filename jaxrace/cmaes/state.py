@@ -76,13 +76,31 @@ def warm_start(state: CMAState, x0=None) -> CMAState:
                           f_hist=jnp.full_like(state.f_hist, jnp.inf), x0=mean, f0=inf)
 
 
+@jax.custom_batching.custom_vmap
+def symmetric_eigh(C):
+    """``jnp.linalg.eigh`` of the symmetric (n, n) C: eigenvalues (n,) ascending, vectors (n, n)."""
+    d2, B = jnp.linalg.eigh(C, symmetrize_input=False)
+    return d2, B
+
+
+@symmetric_eigh.def_vmap
+def _symmetric_eigh_vmap(axis_size, in_batched, C):
+    # One matrix at a time (lax.map), not one batched LAPACK call: the batched kernel splits
+    # its batch over XLA's intra-op thread pool and waits for it, and with a vmapped batch of
+    # runs sharded over several CPU devices (jaxrace.devices) every pool thread ended up
+    # waiting so (a deadlock of `jaxrace sweep` on 2 cores).
+    if not in_batched[0]:
+        return symmetric_eigh(C), (False, False)
+    return jax.lax.map(symmetric_eigh, C), (True, True)
+
+
 def _decompose(C):
     """Symmetrise C, eigen-decompose, clip eigenvalues to [eps*max, EIG_MAX].
 
     Returns (C, B, D): C rebuilt from the clipped spectrum only where clipping acted.
     """
     C = 0.5 * (C + C.T)
-    d2, B = jnp.linalg.eigh(C, symmetrize_input=False)  # C is symmetric now
+    d2, B = symmetric_eigh(C)                           # C is symmetric now
     hi = jnp.asarray(EIG_MAX, C.dtype)
     lo = jnp.minimum(jnp.max(d2), hi) * jnp.finfo(C.dtype).eps
     d2c = jnp.clip(d2, lo, hi)
