@@ -36,9 +36,10 @@ def _sweep_spec(args):
 def cmd_sweep(args) -> int:
     """Many tracks x scenarios x seeds (x settings) in batched closed loops: laps.csv,
     summary.csv/.md, figures, each cell's raceline exports; resumable; local or on Ray."""
-    from jaxrace import sweep
+    from jaxrace import devices, sweep
     from jaxrace.outputs import StopRequest
 
+    cpu_devices = devices.request_cpu_devices()   # before JAX runs anything: cells across cores
     spec = _sweep_spec(args)
     if spec.config.optimizer.dtype == "float64":
         import jax
@@ -49,8 +50,8 @@ def cmd_sweep(args) -> int:
     groups = ", ".join(f"{p.name} {len(p.groups)}" for p in plans)
     print(f"jaxrace sweep: {len(plans)} track(s) x {len(spec.scenarios)} scenario(s) x "
           f"{spec.seeds} seed(s) x {len(sweep.settings(spec))} setting(s) = {cells} cells, "
-          f"{spec.n_laps} laps; compiled batches per track: {groups}; executor {args.executor} "
-          f"-> {args.out}", file=sys.stderr)
+          f"{spec.n_laps} laps; compiled batches per track: {groups}; executor {args.executor}, "
+          f"{cpu_devices} device(s) -> {args.out}", file=sys.stderr)
     with StopRequest() as stop:
         result = sweep.run_sweep(
             spec, args.out, resume=args.resume, overwrite=args.overwrite, executor=args.executor,

@@ -20,6 +20,7 @@ their dtypes).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from typing import Callable, Iterator, NamedTuple
@@ -29,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrace import config as config_mod
+from jaxrace import devices
 from jaxrace.grid import Grid
 from jaxrace.sweep.spec import Cell, Setting, SweepSpec, cell_config, scenario_label
 
@@ -345,7 +347,7 @@ def track_events(plan: TrackPlan, laps: int, resume: dict | None = None,
         friction = batch_frictions(plan, idx)
         for _ in range(int(np.asarray(state.lap)[0]), int(laps)):
             t0 = time.perf_counter()
-            state, record = loop.batch_step(budget, state, friction)
+            state, record = batch_step_per_device()(budget, state, friction)
             recs, hist = host_records(record)
             seconds = time.perf_counter() - t0
             for k in RECORD_FIELDS:
@@ -353,10 +355,20 @@ def track_events(plan: TrackPlan, laps: int, resume: dict | None = None,
             history.append(hist)
             yield LapDone(plan.name, g, int(recs["lap"][0]), {**recs, "history": hist},
                           state_to_arrays(state), seconds)
+        state = jax.device_get(state)        # gathered from the devices, for one cell at a time
         finals = [cell_final(budget, configs[j], loop.unbatch(state, j),
                              cell_laps(records, history, j), cell_statics[j])
                   for j in range(len(idx))]
         yield GroupDone(plan.name, g, finals)
+
+
+@functools.cache
+def batch_step_per_device():
+    """``loop.batch_step`` with the cells split across the CPU devices (``jaxrace.devices``;
+    the cells never talk to each other); on one device it is ``loop.batch_step`` itself."""
+    from jaxrace import loop
+
+    return devices.per_device(loop.batch_step, batch_argnums=(1, 2))
 
 
 def ray_track_task(plan: TrackPlan, laps: int, resume: dict | None, options: dict | None):
