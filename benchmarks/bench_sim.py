@@ -5,7 +5,9 @@ steps; the simulator stops at the lap's end, a batch when its last lap ends, so
 ``steps_driven`` records the controller steps the batch ran) on the built-in hairpin track, raceline planned at 60 % of the grip, MPC with the
 default budget (2 iLQR iterations, horizon 20 x 0.05 s), float32 (the
 library's default). Compile time is reported apart; times are the best of a
-few runs after a warm-up (``block_until_ready``). Also: the JAX MPC step alone
+few runs after a warm-up (``block_until_ready``). Every batch runs whole on one device and,
+where the process has several CPU devices (one per core, ``$JAXRACE_CPU_DEVICES``), split
+across them by ``jaxrace.devices.per_device`` in the same process. Also: the JAX MPC step alone
 (batched, per lap), CasADi IPOPT and SQP per closed-loop step (single lap),
 the peak memory of the 256-lap batch (process peak RSS and XLA's buffer
 estimate), and one whole closed-loop lap, ``jaxrace.loop.step_jit`` (drive + blame
@@ -31,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxrace import devices
 from jaxrace import mpc as M
 from jaxrace.config import load as load_config
 from jaxrace.grid import Grid
@@ -99,13 +102,24 @@ def bench_batches(ref, sdf, fr, batches, repeats, gn_iters=2, plant="kinematic")
                                             plant_params=PlantParams())
         first, wall, cpu = timed(fn, refs, frs, x0s, repeats=repeats)
         out = fn(refs, frs, x0s)
+        split = None
+        if devices.batch_mesh(b) is not None:      # the same batch, one partition per CPU device
+            split_fn = devices.per_device(fn, batch_argnums=(0, 1, 2))
+            s_first, s_wall, s_cpu = timed(split_fn, refs, frs, x0s, repeats=repeats)
+            s_out = split_fn(refs, frs, x0s)
+            split = dict(devices=devices.batch_mesh(b).devices.size, laps_per_s=b / s_wall,
+                         run_wall_s=s_wall, run_cpu_s=s_cpu, compile_and_first_s=s_first,
+                         speedup_vs_one_device=wall / s_wall,
+                         crashed=int(np.sum(np.asarray(s_out.crashed))),
+                         max_state_difference=float(np.max(np.abs(
+                             np.asarray(s_out.states) - np.asarray(out.states)))))
         steps = int(np.max(np.sum(np.asarray(out.valid), axis=1)))
         row = dict(batch=b, plant=plant, gn_iters=gn_iters, compile_and_first_s=first, run_wall_s=wall,
                    plant_steps_per_s=steps * cfg.substeps * b / wall,
                    run_cpu_s=cpu, laps_per_s=b / wall, compile_s_est=max(first - wall, 0.0),
                    laps_completed=int(np.sum(np.asarray(out.lap_completed))),
                    steps_driven=int(np.max(np.sum(np.asarray(out.valid), axis=1))),
-                   crashed=int(np.sum(np.asarray(out.crashed))))
+                   crashed=int(np.sum(np.asarray(out.crashed))), per_device=split)
         if b == max(batches):
             ma = jax.jit(fn).lower(refs, frs, x0s).compile().memory_analysis()
             if ma is not None:
@@ -116,6 +130,10 @@ def bench_batches(ref, sdf, fr, batches, repeats, gn_iters=2, plant="kinematic")
         print(f"{plant:10s} batch {b:4d} gn={gn_iters}: {row['laps_per_s']:7.2f} laps/s (20 s budget), "
               f"{row['plant_steps_per_s']:8.0f} plant steps/s, {row['crashed']} crashed, run "
               f"{wall:6.2f} s wall / {cpu:6.2f} s CPU, compile+first {first:5.1f} s")
+        if split:
+            print(f"{'':10s}   per device x{split['devices']}: {split['laps_per_s']:7.2f} laps/s "
+                  f"(x{split['speedup_vs_one_device']:.2f}), {split['crashed']} crashed, run "
+                  f"{split['run_wall_s']:6.2f} s wall / {split['run_cpu_s']:6.2f} s CPU")
     return rows
 
 
@@ -257,11 +275,14 @@ def main():
     if args.quick:
         args.batches, args.repeats, args.skip_casadi = [1], 1, True
     out_path = OUT.with_name("bench_sim_quick.json") if args.quick else OUT
+    n_devices = devices.request_cpu_devices()   # before any JAX work ($JAXRACE_CPU_DEVICES)
     track, ref, sdf, fr = setup()
-    print(f"jax {jax.__version__} on {jax.devices()[0].platform} ({os.cpu_count()} CPUs, "
+    print(f"jax {jax.__version__} on {n_devices} {jax.devices()[0].platform} device(s) "
+          f"({os.cpu_count()} CPUs, "
           f"load {os.getloadavg()[0]:.1f}); track {track.name}, lap budget {LAP_S} s, "
           f"planned lap {float(ref.T):.2f} s")
-    res = dict(device=str(jax.devices()[0]), platform=platform.platform(), cpus=os.cpu_count(),
+    res = dict(device=str(jax.devices()[0]), devices=n_devices, platform=platform.platform(),
+               cpus=os.cpu_count(),
                load_avg_start=os.getloadavg(), jax=jax.__version__, dtype="float32",
                lap_seconds=LAP_S, controller_hz=20, plant_dt=0.01, horizon=20, track=track.name,
                quick=bool(args.quick))
