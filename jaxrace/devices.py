@@ -1,10 +1,10 @@
-"""Every CPU core for one batch: XLA's host devices, and batches sharded across them.
+"""Every CPU core for one batch: XLA's host devices, and batched programs split across them.
 
 Why: XLA:CPU runs one vmapped program on about one core (the batched MPC step of 64 laps
 spends 4.2 ms on one core and 4.2 ms on two). Split into ``n`` CPU devices with the batch
 axis sharded across them, the same program runs as ``n`` partitions at once: 64 ST laps
-went from 34 to 58 laps/s on 2 cores (``benchmarks/bench_sim.py``). Every lane of a batch
-is independent (laps, sweep cells), so the partitions never talk to each other.
+went from 36.8 to 69.6 laps/s on 2 cores (``benchmarks/bench_sim.py``, 2026-12-22). Every
+lane of a batch is independent (laps, sweep cells), so the partitions never talk to each other.
 
 The device count is a process-wide setting that JAX reads once, when it first runs
 anything; ``request_cpu_devices`` is therefore called by the program's edge (``jaxrace
