@@ -88,8 +88,9 @@ def test_utm_origin_gives_the_same_lap_time(tmp_path):
     # the same first curve and the same time scaling of it (float32 on local coordinates) ...
     assert away["initial_lap_time_s"] == pytest.approx(near["initial_lap_time_s"], rel=1e-4)
     # ... and the optimised lines agree as closely as two runs on tracks 1e-9 m apart can:
-    # CMA-ES amplifies such differences into another path of the search (0.6 % after 30
-    # generations here); before the local frame the far run gave 381.6 s, clearance -1.04 m
-    assert away["feasible"] and away["lap_time_s"] == pytest.approx(near["lap_time_s"], rel=0.01)
+    # CMA-ES amplifies such differences into another path of the search (after 30 generations
+    # 0.6 % on earlier CI hosts, 1.4 % on an AMD EPYC host without AVX-512: the last bits
+    # depend on the CPU); before the local frame the far run gave 381.6 s, clearance -1.04 m
+    assert away["feasible"] and away["lap_time_s"] == pytest.approx(near["lap_time_s"], rel=0.03)
     rl = read_tum_csv(tmp_path / "far" / "raceline.csv")
     assert np.all(np.abs(np.c_[rl.x, rl.y] - shift).max(axis=0) < 50.0)   # world coordinates
