@@ -102,12 +102,12 @@ def bench_batches(ref, sdf, fr, batches, repeats, gn_iters=2, plant="kinematic")
                                             plant_params=PlantParams())
         first, wall, cpu = timed(fn, refs, frs, x0s, repeats=repeats)
         out = fn(refs, frs, x0s)
-        split = None
-        if devices.batch_mesh(b) is not None:      # the same batch, one partition per CPU device
+        split, mesh = None, devices.batch_mesh(b)
+        if mesh is not None:                       # the same batch, one partition per CPU device
             split_fn = devices.per_device(fn, batch_argnums=(0, 1, 2))
             s_first, s_wall, s_cpu = timed(split_fn, refs, frs, x0s, repeats=repeats)
             s_out = split_fn(refs, frs, x0s)
-            split = dict(devices=devices.batch_mesh(b).devices.size, laps_per_s=b / s_wall,
+            split = dict(devices=mesh.devices.size, laps_per_s=b / s_wall,
                          run_wall_s=s_wall, run_cpu_s=s_cpu, compile_and_first_s=s_first,
                          speedup_vs_one_device=wall / s_wall,
                          crashed=int(np.sum(np.asarray(s_out.crashed))),

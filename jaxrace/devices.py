@@ -76,6 +76,11 @@ def per_device(batched_fn, batch_argnums: tuple[int, ...]):
     back sharded along it (``np.asarray`` gathers it). One compile per mesh size. On one
     device, or a batch no device count > 1 divides, this calls ``batched_fn`` as it is.
     Keyword arguments are not split; bind them with ``functools.partial`` beforehand.
+
+    A batched LAPACK call inside ``batched_fn`` (a vmapped ``eigh``, ``solve``) can hang the
+    partitions: the kernel splits its batch over XLA's intra-op pool and waits on it, and all
+    the pool's threads may be partitions waiting so. Decompose one matrix at a time instead
+    (``jaxrace.cmaes.state.symmetric_eigh``) or solve small systems in closed form.
     """
     compiled = {}
 

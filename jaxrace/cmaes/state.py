@@ -88,9 +88,7 @@ def _symmetric_eigh_vmap(axis_size, in_batched, C):
     # One matrix at a time (lax.map), not one batched LAPACK call: the batched kernel splits
     # its batch over XLA's intra-op thread pool and waits for it, and with a vmapped batch of
     # runs sharded over several CPU devices (jaxrace.devices) every pool thread ended up
-    # waiting so (a deadlock of `jaxrace sweep` on 2 cores).
-    if not in_batched[0]:
-        return symmetric_eigh(C), (False, False)
+    # waiting so (a deadlock of `jaxrace sweep` on 2 cores). The rule only runs with C batched.
     return jax.lax.map(symmetric_eigh, C), (True, True)
 
 
