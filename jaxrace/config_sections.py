@@ -155,6 +155,10 @@ class AdaptConfig:
         at high grip or with the two patches.
       cap_share: the cap grants this share of the friction circle (1: the circle itself;
         0.9 cost 3-5 points of lap time at every grip and removed no crash, 5 maps x 2 seeds).
+      par_share: a split map's longitudinal channel is capped (``friction_cap``) and started
+        (``friction_start``) at this share of the friction circle, its lateral channel at the
+        circle (1: both at the circle). The ST car's braking is not bounded by grip, but
+        braking on the circle into a corner unloads its rear axle past its critical speed.
       local_friction: with ``friction_cap``, where the tyres read (``tyre_identification.
         local_mu``, a quarter second's rolling median) below this fraction of the lap's
         friction, the map nodes within ``radius`` of the car get that friction circle too:
@@ -211,6 +215,7 @@ class AdaptConfig:
     identify_slip: bool = True
     friction_cap: bool = True
     cap_share: float = 1.0
+    par_share: float = 1.0
     local_friction: float = 0.7
     friction_start: float = 0.8
     crash_cut: float = 0.1

@@ -41,6 +41,7 @@ def test_yaml_and_overrides(tmp_path):
     ("adapt", "identify_slip", "yes", "identify_slip"),
     ("adapt", "friction_start", 1.2, r"friction_start must be in \[0, 1\]"),
     ("adapt", "cap_share", 0.0, r"cap_share must be in \(0, 1\]"),
+    ("adapt", "par_share", 1.5, r"par_share must be in \(0, 1\]"),
     ("adapt", "crash_cut", -0.1, r"crash_cut must be in \[0, 5\] s"),
     ("sim", "mpc_slip_heading", 2.0, r"mpc_slip_heading must be in \[0, 1\]"),
     ("vehicle", "margin", float("nan"), "must be finite"),

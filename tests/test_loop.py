@@ -301,6 +301,14 @@ def test_friction_cap_puts_every_cell_inside_the_identified_friction_circle(setu
                                np.asarray(loop.cap_to_friction(p, cmap, mu * 0.9, jnp.asarray(True)).M),
                                rtol=1e-12)
     assert low.max() < m_par.max()
+    if split:
+        # adapt.par_share caps the longitudinal channel alone at that share of the circle
+        braked = dataclasses.replace(p, config=dataclasses.replace(
+            cfg, adapt=dataclasses.replace(cfg.adapt, par_share=0.8)))
+        capped_08 = loop.cap_to_friction(braked, cmap, mu, jnp.asarray(True))
+        np.testing.assert_allclose(np.asarray(capped_08.M),
+                                   np.minimum(np.asarray(cmap.M), 0.8 * 0.6 * 9.81 / A), rtol=1e-12)
+        np.testing.assert_array_equal(np.asarray(capped_08.M_perp), m_perp)
 
 
 @pytest.mark.parametrize("limits,split", [("ellipse", False), ("box", False), ("ellipse", True)])
@@ -341,6 +349,15 @@ def test_friction_start_raises_the_unlowered_cells_to_a_share_of_the_circle(setu
     off = dataclasses.replace(p, config=dataclasses.replace(
         cfg, adapt=dataclasses.replace(cfg.adapt, friction_start=0.0)))
     np.testing.assert_array_equal(np.asarray(loop.start_at_friction(off, cmap, mu, yes, yes).M), M)
+    if split:
+        # adapt.par_share: the longitudinal channel starts at that share of the start alone
+        braked = dataclasses.replace(p, config=dataclasses.replace(
+            cfg, adapt=dataclasses.replace(cfg.adapt, par_share=0.8)))
+        started_08 = loop.start_at_friction(braked, cmap, mu, yes, yes)
+        start = 0.8 * 0.9 * 1.1 * 9.81 / A
+        expect = np.where((M >= 1.0) & corridor, np.maximum(M, start), M)
+        np.testing.assert_allclose(np.asarray(started_08.M), expect, rtol=1e-12)
+        np.testing.assert_array_equal(np.asarray(started_08.M_perp), np.asarray(started.M_perp))
 
 
 def test_local_friction_caps_the_nodes_near_a_patch_only(setup):

@@ -78,9 +78,15 @@ def cap_to_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
 def _per_channel(problem: RacelineProblem, cmap: ConstraintMap, update, dtype) -> ConstraintMap:
     """The map with ``update(M, semi_axis)`` applied to each channel: a split map's M with the
     longitudinal semi-axis A and M_perp with B; a single map's M with the largest
-    acceleration M = 1 grants [m/s^2] (the ellipse's larger semi-axis, the box's corner)."""
+    acceleration M = 1 grants [m/s^2] (the ellipse's larger semi-axis, the box's corner).
+
+    A split map's longitudinal channel gets ``A / adapt.par_share``: every circle ``update``
+    grants it (the cap, the start) is then that share of the circle. Why: braking hard
+    unloads the ST car's rear axle (0.42 of its load at 8.8 m/s^2), so braking on the circle
+    into a corner takes it past its critical speed, where turning on the circle does not."""
     A, B = cmap.a_par_nominal.astype(dtype), cmap.a_perp_nominal.astype(dtype)
     if cmap.split:
+        A = A / jnp.asarray(problem.config.adapt.par_share, dtype)
         return cmap._replace(M=update(cmap.M, A), M_perp=update(cmap.M_perp, B))
     reach = jnp.maximum(A, B) if problem.combined else jnp.sqrt(A * A + B * B)
     return cmap._replace(M=update(cmap.M, reach))
