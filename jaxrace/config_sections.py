@@ -175,6 +175,8 @@ class AdaptConfig:
         step alone climbs a few per cent a lap: at mu 1.1 the loop ended 1.6-11.9 % above the
         OCP after 15 laps; from 0.8 of the circle -3.4 to +7.9 % with one crash in 225 laps
         (0.9: -4.4 to +6.6 %, but 9 crashes, 8 of them on wall1).
+      start_on: which lap starts the map at ``friction_start`` (``loop.start_lap``):
+        "first" (lap 1, if it did not crash) or "clean" (the first lap that did not crash).
       crash_cut: the tyre readings leave out this much of a lap before a crash [s] (the
         last moments against the wall). The force balance reads a sliding car right: 0.5 s
         left out the whole patch on maps where the car crashed within half a second of
@@ -218,6 +220,7 @@ class AdaptConfig:
     par_share: float = 1.0
     local_friction: float = 0.7
     friction_start: float = 0.8
+    start_on: str = "first"
     crash_cut: float = 0.1
     error_point: str = "rear"
     conservative: str = "slide"

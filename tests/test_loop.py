@@ -106,6 +106,28 @@ def test_checkpoint_round_trip(setup):
     wrong = dict(arrays, state_000=np.zeros(3))
     with pytest.raises(ValueError, match="shape"):
         loop.state_from_arrays(state, wrong)
+    # a checkpoint from before LoopState.started (its last leaf) loads with the flag unset
+    last = len(jax.tree_util.tree_leaves(state)) - 1
+    older = {k: v for k, v in arrays.items() if k != f"state_{last:03d}"}
+    assert not bool(loop.state_from_arrays(state, older)[0].started)
+    with pytest.raises(ValueError, match="state_000"):
+        loop.state_from_arrays(state, {k: v for k, v in arrays.items() if k != "state_000"})
+
+
+@pytest.mark.parametrize("start_on", ["first", "clean"])
+def test_start_lap_is_the_first_lap_or_the_first_clean_lap(setup, start_on):
+    """``adapt.start_on``: "first" starts the map on lap 1 if it did not crash, never later;
+    "clean" on the first lap that did not crash, once."""
+    from jaxrace.loop.lap_step import start_lap
+    track, config, problem, state = setup
+    p = dataclasses.replace(problem, config=dataclasses.replace(
+        config, adapt=dataclasses.replace(config.adapt, start_on=start_on)))
+    yes, no = jnp.asarray(True), jnp.asarray(False)
+    fresh = state._replace(started=no)
+    assert bool(start_lap(p, fresh, 1, no))
+    assert not bool(start_lap(p, fresh, 1, yes))
+    assert bool(start_lap(p, fresh._replace(lap=jnp.asarray(2)), 3, no)) == (start_on == "clean")
+    assert not bool(start_lap(p, state._replace(started=yes, lap=jnp.asarray(2)), 3, no))
 
 
 def test_wheelbase_changes_the_simulated_car(setup):

@@ -10,8 +10,9 @@
    a new constraint map (one channel, or two for ``adapt.limit_map = "split"``); after a
    lap that failed anywhere (a conservative error) the progressive gain is multiplied by
    ``failure_backoff``; with ``adapt.friction_cap`` no cell grants more than the identified
-   tyres' friction circle (``cap_to_friction``), and after a first lap without a crash the
-   corridor's unlowered cells start at ``adapt.friction_start`` of it (``start_at_friction``);
+   tyres' friction circle (``cap_to_friction``), and after a first lap without a crash (lap 1,
+   or the first of the run with ``adapt.start_on = "clean"``) the corridor's unlowered cells
+   start at ``adapt.friction_start`` of it (``start_at_friction``);
 3. **replan**: CMA-ES continues *warm* on the new map (same mean, covariance and step
    size), followed by the gradient polish.
 

@@ -203,6 +203,9 @@ def state_from_arrays(template: LoopState, arrays: dict) -> tuple[LoopState, lis
     new = []
     for i, leaf in enumerate(leaves):
         key = f"state_{i:03d}"
+        if key not in arrays and i == len(leaves) - 1 and f"state_{i - 1:03d}" in arrays:
+            new.append(jnp.asarray(leaf))       # LoopState.started, added after such checkpoints
+            continue
         if key not in arrays:
             raise ValueError(f"checkpoint has no {key} (a loop state of another layout)")
         a = np.asarray(arrays[key])

@@ -47,6 +47,8 @@ class LoopState(NamedTuple):
       mpc_slip_mu: () friction of the MPC's tyre-slip model on the next lap [-]
         (``sim.mpc_slip_mu`` at first; refit after every lap with ``adapt.identify_slip``,
         ``jaxrace.tyre_identification``).
+      started: () bool, the map was started at the identified friction circle
+        (``loop.start_at_friction``, once per run).
     """
 
     theta: jnp.ndarray
@@ -61,6 +63,7 @@ class LoopState(NamedTuple):
     M_perp: jnp.ndarray | None = None
     V_perp: jnp.ndarray | None = None
     mpc_slip_mu: jnp.ndarray | None = None
+    started: jnp.ndarray | None = None
 
 
 class LapRecord(NamedTuple):
@@ -130,7 +133,8 @@ def init_state(problem: RacelineProblem, theta, cma_state: cmaes.CMAState,
                      seed=jnp.asarray(cfg.optimizer.seed if seed is None else seed, jnp.int32),
                      gains=loop_gains(cfg) if gains is None else gains,
                      M_perp=as_wide(cmap.M_perp), V_perp=as_wide(cmap.V_perp),
-                     mpc_slip_mu=jnp.asarray(cfg.sim.mpc_slip_mu, wide))
+                     mpc_slip_mu=jnp.asarray(cfg.sim.mpc_slip_mu, wide),
+                     started=jnp.asarray(False))
 
 
 def state_map(problem: RacelineProblem, state: LoopState) -> ConstraintMap:
@@ -320,6 +324,23 @@ def _observed_range(cmap: ConstraintMap, V0: float):
     return lo, hi
 
 
+def _started(state: LoopState):
+    """Whether the run's map was started at the friction circle (a state without the flag,
+    from an older checkpoint, counts as started after its first lap)."""
+    return state.lap >= 1 if state.started is None else state.started
+
+
+def start_lap(problem: RacelineProblem, state: LoopState, lap_no, crashed):
+    """() bool: this lap starts the map at the friction circle (``adapt.start_on``): "first",
+    lap 1 if it did not crash (the start is then skipped for good), or "clean", the first lap
+    of the run that did not crash. Why "clean": with two patches lap 1 crashes in one and
+    lap 2 in the other, and skipping the start left the rest of the track climbing from the
+    prior a few per cent a lap."""
+    if problem.config.adapt.start_on == "first":
+        return (lap_no == 1) & ~crashed
+    return ~_started(state) & ~crashed
+
+
 # ----------------------------------------------------------------------------- the step
 
 def step(problem: RacelineProblem, state: LoopState, friction: Grid):
@@ -342,8 +363,9 @@ def step(problem: RacelineProblem, state: LoopState, friction: Grid):
     slip_mu, fitted = next_slip_mu(problem, readings, state.mpc_slip_mu)
     fb = g.feedback._replace(w_plus=g.feedback.w_plus * state.progress_scale)
     learned = learn(problem, cmap, ref, lap, fb)
-    # the start trusts a uniform grip: not after a first lap that crashed (a patch, or less grip)
-    started = start_at_friction(problem, learned.cmap, slip_mu, fitted, (lap_no == 1) & ~lap.crashed)
+    # the start trusts a uniform grip: not after a lap that crashed (a patch, or less grip)
+    start_now = start_lap(problem, state, lap_no, lap.crashed)
+    started = start_at_friction(problem, learned.cmap, slip_mu, fitted, start_now)
     learned = learned._replace(cmap=cap_to_friction(problem, started, slip_mu, fitted, readings))
     scale = jnp.where(learned.failed, state.progress_scale * g.failure_backoff, state.progress_scale)
     key = jax.random.fold_in(jax.random.PRNGKey(state.seed + lap_no), 0)
@@ -364,7 +386,8 @@ def step(problem: RacelineProblem, state: LoopState, friction: Grid):
         mpc_slip_mu=state.mpc_slip_mu if slip_on(problem) else jnp.zeros_like(state.mpc_slip_mu))
     new = LoopState(theta=theta, cma=cma, M=learned.cmap.M, V=learned.cmap.V, progress_scale=scale,
                     lap=lap_no, generations=generations, seed=state.seed, gains=g,
-                    M_perp=learned.cmap.M_perp, V_perp=learned.cmap.V_perp, mpc_slip_mu=slip_mu)
+                    M_perp=learned.cmap.M_perp, V_perp=learned.cmap.V_perp, mpc_slip_mu=slip_mu,
+                    started=_started(state) | (start_now & fitted))
     return new, record
 
 
