@@ -75,6 +75,34 @@ def cap_to_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
     return _per_channel(problem, cmap, capped, mu.dtype)
 
 
+def floor_to_readings(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
+                      readings) -> ConstraintMap:
+    """The map with no node near this lap's tyre readings below ``adapt.read_floor`` of the
+    friction circle they read there (0: off; each channel of a split map by its semi-axis).
+
+    The circle at a node is that of the lowest rolling reading (``tyre_identification.
+    local_mu``, at most the lap's fit ``mu``) of the samples within ``adapt.radius`` of it;
+    nodes no reading reaches keep their M. Why: the blame lowers by how far the car slid,
+    and one failure after another took the two 0.22 patches to M 0.13-0.2 where the tyres
+    read 0.31 (a wide region, as the blame reaches 6 m back and across the corridor): the
+    loop then ended 14-22 % above the OCP. The readings are within 1-2 % of the truth, so
+    what they read bounds how far down a failure needs to take the map."""
+    a = problem.config.adapt
+    if not (a.read_floor > 0 and a.identify_slip and slip_on(problem)):
+        return cmap
+    local, known = tyre_identification.local_mu(readings)
+    read = jnp.minimum(local.astype(mu.dtype), mu) * G
+    circle = min_near(jnp.full(cmap.M.shape, jnp.inf, mu.dtype), cmap.origin, cmap.resolution,
+                      readings.cg.astype(mu.dtype), read, fitted & known, a.radius,
+                      window_halfwidth(a.radius, a.map_resolution))
+    floor = a.read_floor * a.cap_share * circle
+
+    def floored(M, semi_axis):
+        return jnp.where(jnp.isfinite(circle), jnp.maximum(M, floor / semi_axis), M)
+
+    return _per_channel(problem, cmap, floored, mu.dtype)
+
+
 def _per_channel(problem: RacelineProblem, cmap: ConstraintMap, update, dtype) -> ConstraintMap:
     """The map with ``update(M, semi_axis)`` applied to each channel: a split map's M with the
     longitudinal semi-axis A and M_perp with B; a single map's M with the largest
