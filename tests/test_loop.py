@@ -425,14 +425,15 @@ def test_local_friction_caps_the_nodes_near_a_patch_only(setup):
                                min(1.5, 1.1 * 9.81 / reach))
 
 
-def test_read_floor_raises_the_nodes_near_readings_to_a_share_of_their_circle(setup):
-    """``adapt.read_floor``: a node within ``radius`` of usable readings is raised to that share
-    of the lowest circle read near it (the lap's fit mu where the reading is higher), M above
-    the floor and nodes no reading reaches keep their value; without a fit, or off, nothing
-    changes. Node by node against distances computed here."""
+def test_read_floor_raises_the_nodes_near_patch_readings_to_a_share_of_their_circle(setup):
+    """``adapt.read_floor``: a node within ``radius`` of patch readings (below ``local_friction``
+    of the lap's mu) is raised to that share of the lowest circle read near it; M above the
+    floor, nodes near high-grip readings only and nodes no reading reaches keep their value;
+    without a fit, or off, nothing changes. Node by node against distances computed here."""
     from jaxrace.tyre_identification import LOCAL_WINDOW, TyreReadings
     track, config, problem, state = setup
-    cfg = dataclasses.replace(config, adapt=dataclasses.replace(config.adapt, read_floor=0.8))
+    cfg = dataclasses.replace(config, adapt=dataclasses.replace(config.adapt, read_floor=0.8,
+                                                                local_friction=0.7))
     p = dataclasses.replace(problem, config=cfg)
     cmap = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), p.cmap)
     rng = np.random.default_rng(3)
@@ -440,11 +441,10 @@ def test_read_floor_raises_the_nodes_near_readings_to_a_share_of_their_circle(se
     cmap = cmap._replace(M=jnp.asarray(M0))
     J = 40
     xy = np.asarray(track.xy)[::max(len(track.xy) // J, 1)][:J]
-    inv = np.full(J, 1 / 1.2)                              # reads above the fit: the fit counts
-    inv[10:20] = 1 / 0.3
-    use = np.ones(J, bool)
-    use[30:] = False                                      # no reading on the last samples
-    readings = TyreReadings(jnp.asarray(inv), jnp.asarray(use), jnp.asarray(xy))
+    inv = np.full(J, 1 / 1.1)
+    inv[10:16] = 1 / 0.3                                   # two patches, 0.3 and 0.5
+    inv[16:22] = 1 / 0.5
+    readings = TyreReadings(jnp.asarray(inv), jnp.ones(J, bool), jnp.asarray(xy))
     mu = jnp.asarray(1.1)
     floored = np.asarray(loop.floor_to_readings(p, cmap, mu, jnp.asarray(True), readings).M)
     reach = max(float(cmap.a_par_nominal), float(cmap.a_perp_nominal))
@@ -452,21 +452,22 @@ def test_read_floor_raises_the_nodes_near_readings_to_a_share_of_their_circle(se
     nodes = np.asarray(cmap.origin) + float(cmap.resolution) * np.stack(
         np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij"), -1)
     h = LOCAL_WINDOW // 2
-    known = [j for j in range(J) if use[j] and sum(use[max(j - h, 0):j + h + 1]) > h]
-    read = np.array([min(1 / np.median(inv[max(j - h, 0):j + h + 1][use[max(j - h, 0):j + h + 1]]), 1.1)
-                     for j in known])
-    d = np.linalg.norm(nodes[:, :, None, :] - xy[known][None, None], axis=-1)       # (NX, NY, k)
-    reached = d <= cfg.adapt.radius - 1e-9
-    clear = np.all(d > cfg.adapt.radius + 1e-9, axis=-1)
-    circle = np.min(np.where(reached, read[None, None], np.inf), axis=-1)
-    sure = np.any(reached, axis=-1) & np.all(reached | (d > cfg.adapt.radius + 1e-9), axis=-1)
+    read = np.array([1 / np.median(inv[max(j - h, 0):j + h + 1]) for j in range(J)])
+    low = read < 0.7 * 1.1
+    assert low.sum() >= 10
+    d = np.linalg.norm(nodes[:, :, None, :] - xy[low][None, None], axis=-1)       # (NX, NY, k)
+    r = cfg.adapt.radius
+    reached, clear = d <= r - 1e-9, np.all(d > r + 1e-9, axis=-1)
+    sure = np.any(reached, axis=-1) & np.all(reached | (d > r + 1e-9), axis=-1)
+    circle = np.min(np.where(reached, read[low][None, None], np.inf), axis=-1)
     expect = np.maximum(M0, 0.8 * circle * 9.81 / reach)
     np.testing.assert_allclose(floored[sure], expect[sure], rtol=1e-12)
-    np.testing.assert_array_equal(floored[clear], M0[clear])
-    assert (floored[sure] > M0[sure]).sum() > 10 and (floored[sure] == M0[sure]).sum() > 10
-    assert np.isclose(floored[sure], 0.8 * 0.3 * 9.81 / reach).sum() > 5      # the patch's floor
-    for args in ((mu, jnp.asarray(False), readings),):
-        np.testing.assert_array_equal(np.asarray(loop.floor_to_readings(p, cmap, *args).M), M0)
+    np.testing.assert_array_equal(floored[clear], M0[clear])       # high grip or no reading
+    assert (floored[sure] > M0[sure]).sum() > 5 and (floored[sure] == M0[sure]).sum() > 5
+    assert np.isclose(floored[sure], 0.8 * 0.3 * 9.81 / reach).sum() > 2
+    assert np.isclose(floored[sure], 0.8 * 0.5 * 9.81 / reach).sum() > 2
+    np.testing.assert_array_equal(
+        np.asarray(loop.floor_to_readings(p, cmap, mu, jnp.asarray(False), readings).M), M0)
     off = dataclasses.replace(p, config=config)
     np.testing.assert_array_equal(
         np.asarray(loop.floor_to_readings(off, cmap, mu, jnp.asarray(True), readings).M), M0)

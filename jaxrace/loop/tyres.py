@@ -77,23 +77,27 @@ def cap_to_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
 
 def floor_to_readings(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
                       readings) -> ConstraintMap:
-    """The map with no node near this lap's tyre readings below ``adapt.read_floor`` of the
+    """The map with no node near this lap's patch readings below ``adapt.read_floor`` of the
     friction circle they read there (0: off; each channel of a split map by its semi-axis).
 
-    The circle at a node is that of the lowest rolling reading (``tyre_identification.
-    local_mu``, at most the lap's fit ``mu``) of the samples within ``adapt.radius`` of it;
-    nodes no reading reaches keep their M. Why: the blame lowers by how far the car slid,
-    and one failure after another took the two 0.22 patches to M 0.13-0.2 where the tyres
-    read 0.31 (a wide region, as the blame reaches 6 m back and across the corridor): the
-    loop then ended 14-22 % above the OCP. The readings are within 1-2 % of the truth, so
-    what they read bounds how far down a failure needs to take the map."""
+    Patch readings are those of ``local_friction`` (a rolling reading, ``tyre_identification.
+    local_mu``, below that fraction of the lap's fit ``mu``). The circle at a node is that of
+    the lowest such reading within ``adapt.radius`` of it; nodes no patch reading reaches keep
+    their M. Why: the blame lowers by how far the car slid, and one failure after another
+    took the two 0.22 patches to M 0.13-0.2 where the tyres read 0.31 (a wide region, as the
+    blame reaches 6 m back and across the corridor): the loop then ended 14-22 % above the
+    OCP. The readings are within 1-2 % of the truth, so what they read bounds how far down a
+    failure needs to take the map there. Not under uniform grip: a floor at every reading
+    kept wall1 at mu 0.9 crashing on the same spot lap after lap (the crash read the full
+    circle, and the floor undid the blame's lowering)."""
     a = problem.config.adapt
-    if not (a.read_floor > 0 and a.identify_slip and slip_on(problem)):
+    if not (a.read_floor > 0 and a.local_friction > 0 and a.identify_slip and slip_on(problem)):
         return cmap
     local, known = tyre_identification.local_mu(readings)
-    read = jnp.minimum(local.astype(mu.dtype), mu) * G
+    local = local.astype(mu.dtype)
+    patch = fitted & known & (local < a.local_friction * mu)
     circle = min_near(jnp.full(cmap.M.shape, jnp.inf, mu.dtype), cmap.origin, cmap.resolution,
-                      readings.cg.astype(mu.dtype), read, fitted & known, a.radius,
+                      readings.cg.astype(mu.dtype), local * G, patch, a.radius,
                       window_halfwidth(a.radius, a.map_resolution))
     floor = a.read_floor * a.cap_share * circle
 
