@@ -466,6 +466,16 @@ def test_read_floor_raises_the_nodes_near_patch_readings_to_a_share_of_their_cir
     assert (floored[sure] > M0[sure]).sum() > 5 and (floored[sure] == M0[sure]).sum() > 5
     assert np.isclose(floored[sure], 0.8 * 0.3 * 9.81 / reach).sum() > 2
     assert np.isclose(floored[sure], 0.8 * 0.5 * 9.81 / reach).sum() > 2
+    # nodes near the samples on the way into a crash keep what the blame gave them
+    crashing = np.zeros(J, bool)
+    crashing[12:14] = True
+    near_crash = np.any(np.linalg.norm(nodes[:, :, None, :] - xy[crashing][None, None], axis=-1)
+                        <= r + 1e-9, axis=-1)
+    kept = np.asarray(loop.floor_to_readings(p, cmap, mu, jnp.asarray(True), readings,
+                                             jnp.asarray(crashing)).M)
+    np.testing.assert_array_equal(kept[near_crash], M0[near_crash])
+    assert (floored[near_crash] > M0[near_crash]).any()
+    np.testing.assert_array_equal(kept[~near_crash], floored[~near_crash])
     np.testing.assert_array_equal(
         np.asarray(loop.floor_to_readings(p, cmap, mu, jnp.asarray(False), readings).M), M0)
     off = dataclasses.replace(p, config=config)

@@ -10,8 +10,8 @@ from jaxrace import cmaes, feedback, nurbs, sim, timing
 from jaxrace.constraint_map import ConstraintMap, lateral_scale_at, scale_at, split_map
 from jaxrace.feedback import FeedbackParams
 from jaxrace.grid import Grid
-from jaxrace.loop.tyres import (cap_to_friction, floor_to_readings, next_slip_mu, slip_on,
-                                start_at_friction, tyre_readings)
+from jaxrace.loop.tyres import (cap_to_friction, crash_samples, floor_to_readings, next_slip_mu,
+                                slip_on, start_at_friction, tyre_readings)
 from jaxrace.optimize import polish_per_stage, polish_stages
 from jaxrace.problem import (RacelineProblem, feedback_params, map_limits, mpc_weights, plant_params,
                              sim_settings, slip_at, vehicle_params, wide_dtype)
@@ -368,7 +368,8 @@ def step(problem: RacelineProblem, state: LoopState, friction: Grid):
     start_now = start_lap(problem, state, lap_no, lap.crashed)
     started = start_at_friction(problem, learned.cmap, slip_mu, fitted, start_now)
     capped = cap_to_friction(problem, started, slip_mu, fitted, readings)
-    learned = learned._replace(cmap=floor_to_readings(problem, capped, slip_mu, fitted, readings))
+    learned = learned._replace(cmap=floor_to_readings(problem, capped, slip_mu, fitted, readings,
+                                                      crash_samples(problem, lap)))
     scale = jnp.where(learned.failed, state.progress_scale * g.failure_backoff, state.progress_scale)
     key = jax.random.fold_in(jax.random.PRNGKey(state.seed + lap_no), 0)
     theta, cma, history = replan(problem, state.theta, state.cma,

@@ -76,7 +76,7 @@ def cap_to_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
 
 
 def floor_to_readings(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
-                      readings) -> ConstraintMap:
+                      readings, crashing=None) -> ConstraintMap:
     """The map with no node near this lap's patch readings below ``adapt.read_floor`` of the
     friction circle they read there (0: off; each channel of a split map by its semi-axis).
 
@@ -89,22 +89,36 @@ def floor_to_readings(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
     OCP. The readings are within 1-2 % of the truth, so what they read bounds how far down a
     failure needs to take the map there. Not under uniform grip: a floor at every reading
     kept wall1 at mu 0.9 crashing on the same spot lap after lap (the crash read the full
-    circle, and the floor undid the blame's lowering)."""
+    circle, and the floor undid the blame's lowering). For the same reason nodes within
+    ``radius`` of the samples ``crashing`` (J,) bool marks (``crash_samples``: the car on its
+    way into a crash) keep what the blame gave them."""
     a = problem.config.adapt
     if not (a.read_floor > 0 and a.local_friction > 0 and a.identify_slip and slip_on(problem)):
         return cmap
     local, known = tyre_identification.local_mu(readings)
     local = local.astype(mu.dtype)
     patch = fitted & known & (local < a.local_friction * mu)
+    cg, halfwidth = readings.cg.astype(mu.dtype), window_halfwidth(a.radius, a.map_resolution)
     circle = min_near(jnp.full(cmap.M.shape, jnp.inf, mu.dtype), cmap.origin, cmap.resolution,
-                      readings.cg.astype(mu.dtype), local * G, patch, a.radius,
-                      window_halfwidth(a.radius, a.map_resolution))
+                      cg, local * G, patch, a.radius, halfwidth)
+    if crashing is not None:        # -inf: no floor near the crash
+        circle = min_near(circle, cmap.origin, cmap.resolution, cg,
+                          jnp.full(crashing.shape, -jnp.inf, mu.dtype), crashing, a.radius, halfwidth)
     floor = a.read_floor * a.cap_share * circle
 
     def floored(M, semi_axis):
-        return jnp.where(jnp.isfinite(circle), jnp.maximum(M, floor / semi_axis), M)
+        return jnp.where(circle < jnp.inf, jnp.maximum(M, floor / semi_axis), M)
 
     return _per_channel(problem, cmap, floored, mu.dtype)
+
+
+def crash_samples(problem: RacelineProblem, lap: sim.LapResult):
+    """(J,) bool: the samples of the last ``adapt.grip_window`` seconds before the lap's crash
+    (none if it did not crash)."""
+    s = problem.config.sim
+    window = max(int(round(problem.config.adapt.grip_window / (s.dt * s.substeps))), 1)
+    j = jnp.arange(lap.valid.shape[0])
+    return lap.crashed & (j > lap.crash_index - window) & (j <= lap.crash_index)
 
 
 def _per_channel(problem: RacelineProblem, cmap: ConstraintMap, update, dtype) -> ConstraintMap:
