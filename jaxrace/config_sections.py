@@ -169,10 +169,10 @@ class AdaptConfig:
         the MPC's model the true friction at each horizon stage as well (an oracle test,
         2026-12-17) made every lap crash on four of five maps: the patches' crashes are not
         the MPC's model.
-      read_floor: after a lap whose tyres were identified, no map node near its patch readings
-        (those ``local_friction`` caps) stays below this share of the friction circle they
-        read there (``cap_share`` of it; ``loop.floor_to_readings``; 0: off, the paper, where
-        only the blame sizes a failure).
+      read_floor: after a lap whose tyres were identified, its update takes no map node near
+        its tyre readings below this share of the friction circle they read there (``cap_share``
+        of it), nor below where the node was if that was lower; nodes near a crash excepted
+        (``loop.floor_to_readings``; 0: off, the paper, where only the blame sizes a failure).
       friction_start: after the first lap whose tyres were identified, if it did not crash,
         every corridor cell the blame left at or above the prior starts at this fraction of that
         friction circle (``loop.start_at_friction``; 0: off, the paper). The progressive

@@ -425,59 +425,62 @@ def test_local_friction_caps_the_nodes_near_a_patch_only(setup):
                                min(1.5, 1.1 * 9.81 / reach))
 
 
-def test_read_floor_raises_the_nodes_near_patch_readings_to_a_share_of_their_circle(setup):
-    """``adapt.read_floor``: a node within ``radius`` of patch readings (below ``local_friction``
-    of the lap's mu) is raised to that share of the lowest circle read near it; M above the
-    floor, nodes near high-grip readings only and nodes no reading reaches keep their value;
+def test_read_floor_bounds_what_a_lap_takes_off_the_nodes_near_its_readings(setup):
+    """``adapt.read_floor``: after the update a node within ``radius`` of usable readings is at
+    least the smaller of that share of the lowest circle read near it (the lap's fit mu where
+    a reading is higher) and its value before the lap; it is never raised above either; nodes
+    no reading reaches and nodes near the samples into a crash keep the update's value;
     without a fit, or off, nothing changes. Node by node against distances computed here."""
     from jaxrace.tyre_identification import LOCAL_WINDOW, TyreReadings
     track, config, problem, state = setup
-    cfg = dataclasses.replace(config, adapt=dataclasses.replace(config.adapt, read_floor=0.8,
-                                                                local_friction=0.7))
+    cfg = dataclasses.replace(config, adapt=dataclasses.replace(config.adapt, read_floor=0.8))
     p = dataclasses.replace(problem, config=cfg)
     cmap = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), p.cmap)
     rng = np.random.default_rng(3)
-    M0 = rng.uniform(0.1, 1.6, cmap.M.shape)
-    cmap = cmap._replace(M=jnp.asarray(M0))
+    M0 = rng.uniform(0.1, 1.6, cmap.M.shape)              # after the lap's update
+    Mb = rng.uniform(0.1, 1.6, cmap.M.shape)              # before the lap
+    before, cmap = cmap._replace(M=jnp.asarray(Mb)), cmap._replace(M=jnp.asarray(M0))
     J = 40
     xy = np.asarray(track.xy)[::max(len(track.xy) // J, 1)][:J]
-    inv = np.full(J, 1 / 1.1)
-    inv[10:16] = 1 / 0.3                                   # two patches, 0.3 and 0.5
-    inv[16:22] = 1 / 0.5
-    readings = TyreReadings(jnp.asarray(inv), jnp.ones(J, bool), jnp.asarray(xy))
+    inv = np.full(J, 1 / 1.2)                              # reads above the fit: the fit counts
+    inv[10:20] = 1 / 0.3
+    use = np.ones(J, bool)
+    use[30:] = False                                      # no reading on the last samples
+    readings = TyreReadings(jnp.asarray(inv), jnp.asarray(use), jnp.asarray(xy))
     mu = jnp.asarray(1.1)
-    floored = np.asarray(loop.floor_to_readings(p, cmap, mu, jnp.asarray(True), readings).M)
+    floored = np.asarray(loop.floor_to_readings(p, cmap, before, mu, jnp.asarray(True), readings).M)
     reach = max(float(cmap.a_par_nominal), float(cmap.a_perp_nominal))
     nx, ny = cmap.M.shape
     nodes = np.asarray(cmap.origin) + float(cmap.resolution) * np.stack(
         np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij"), -1)
     h = LOCAL_WINDOW // 2
-    read = np.array([1 / np.median(inv[max(j - h, 0):j + h + 1]) for j in range(J)])
-    low = read < 0.7 * 1.1
-    assert low.sum() >= 10
-    d = np.linalg.norm(nodes[:, :, None, :] - xy[low][None, None], axis=-1)       # (NX, NY, k)
+    known = [j for j in range(J) if use[j] and sum(use[max(j - h, 0):j + h + 1]) > h]
+    read = np.array([min(1 / np.median(inv[max(j - h, 0):j + h + 1][use[max(j - h, 0):j + h + 1]]), 1.1)
+                     for j in known])
     r = cfg.adapt.radius
+    d = np.linalg.norm(nodes[:, :, None, :] - xy[known][None, None], axis=-1)       # (NX, NY, k)
     reached, clear = d <= r - 1e-9, np.all(d > r + 1e-9, axis=-1)
     sure = np.any(reached, axis=-1) & np.all(reached | (d > r + 1e-9), axis=-1)
-    circle = np.min(np.where(reached, read[low][None, None], np.inf), axis=-1)
-    expect = np.maximum(M0, 0.8 * circle * 9.81 / reach)
+    circle = np.min(np.where(reached, read[None, None], np.inf), axis=-1)
+    expect = np.maximum(M0, np.minimum(0.8 * circle * 9.81 / reach, Mb))
     np.testing.assert_allclose(floored[sure], expect[sure], rtol=1e-12)
-    np.testing.assert_array_equal(floored[clear], M0[clear])       # high grip or no reading
-    assert (floored[sure] > M0[sure]).sum() > 5 and (floored[sure] == M0[sure]).sum() > 5
-    assert np.isclose(floored[sure], 0.8 * 0.3 * 9.81 / reach).sum() > 2
-    assert np.isclose(floored[sure], 0.8 * 0.5 * 9.81 / reach).sum() > 2
+    np.testing.assert_array_equal(floored[clear], M0[clear])
+    raised = floored[sure] > M0[sure]
+    assert raised.sum() > 10 and (~raised).sum() > 10
+    assert np.all(floored[sure][raised] <= np.maximum(Mb[sure][raised], M0[sure][raised]))
+    assert np.isclose(floored[sure], 0.8 * 0.3 * 9.81 / reach).sum() > 2      # the patch's floor
     # nodes near the samples on the way into a crash keep what the blame gave them
     crashing = np.zeros(J, bool)
     crashing[12:14] = True
     near_crash = np.any(np.linalg.norm(nodes[:, :, None, :] - xy[crashing][None, None], axis=-1)
                         <= r + 1e-9, axis=-1)
-    kept = np.asarray(loop.floor_to_readings(p, cmap, mu, jnp.asarray(True), readings,
+    kept = np.asarray(loop.floor_to_readings(p, cmap, before, mu, jnp.asarray(True), readings,
                                              jnp.asarray(crashing)).M)
     np.testing.assert_array_equal(kept[near_crash], M0[near_crash])
     assert (floored[near_crash] > M0[near_crash]).any()
     np.testing.assert_array_equal(kept[~near_crash], floored[~near_crash])
     np.testing.assert_array_equal(
-        np.asarray(loop.floor_to_readings(p, cmap, mu, jnp.asarray(False), readings).M), M0)
+        np.asarray(loop.floor_to_readings(p, cmap, before, mu, jnp.asarray(False), readings).M), M0)
     off = dataclasses.replace(p, config=config)
     np.testing.assert_array_equal(
-        np.asarray(loop.floor_to_readings(off, cmap, mu, jnp.asarray(True), readings).M), M0)
+        np.asarray(loop.floor_to_readings(off, cmap, before, mu, jnp.asarray(True), readings).M), M0)

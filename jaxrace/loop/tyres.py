@@ -75,41 +75,48 @@ def cap_to_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
     return _per_channel(problem, cmap, capped, mu.dtype)
 
 
-def floor_to_readings(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
-                      readings, crashing=None) -> ConstraintMap:
-    """The map with no node near this lap's patch readings below ``adapt.read_floor`` of the
-    friction circle they read there (0: off; each channel of a split map by its semi-axis).
+def floor_to_readings(problem: RacelineProblem, cmap: ConstraintMap, before: ConstraintMap, mu,
+                      fitted, readings, crashing=None) -> ConstraintMap:
+    """The map ``cmap`` after a lap's update, with no node near the lap's tyre readings lowered
+    below ``adapt.read_floor`` of the friction circle they read there (0: off), nor below
+    its value in ``before`` (the map the lap was planned on) if that was lower: the floor
+    bounds what one lap's failures take off a node; it never raises one. Each channel of a
+    split map by its own semi-axis.
 
-    Patch readings are those of ``local_friction`` (a rolling reading, ``tyre_identification.
-    local_mu``, below that fraction of the lap's fit ``mu``). The circle at a node is that of
-    the lowest such reading within ``adapt.radius`` of it; nodes no patch reading reaches keep
-    their M. Why: the blame lowers by how far the car slid, and one failure after another
-    took the two 0.22 patches to M 0.13-0.2 where the tyres read 0.31 (a wide region, as the
-    blame reaches 6 m back and across the corridor): the loop then ended 14-22 % above the
-    OCP. The readings are within 1-2 % of the truth, so what they read bounds how far down a
-    failure needs to take the map there. Not under uniform grip: a floor at every reading
-    kept wall1 at mu 0.9 crashing on the same spot lap after lap (the crash read the full
-    circle, and the floor undid the blame's lowering). For the same reason nodes within
-    ``radius`` of the samples ``crashing`` (J,) bool marks (``crash_samples``: the car on its
-    way into a crash) keep what the blame gave them."""
+    The circle at a node is that of the lowest rolling reading (``tyre_identification.
+    local_mu``, at most the lap's fit ``mu``) of the samples within ``adapt.radius`` of it;
+    nodes no reading reaches, and nodes within ``radius`` of the samples ``crashing`` (J,)
+    marks (``crash_samples``: the car on its way into a crash), keep what the blame gave them.
+
+    Why: the blame lowers by how far the car slid, up to 6 m back along the lap and across
+    the corridor. With two 0.22 patches, one failure after another took a region several
+    metres wide, mostly of full grip, to M 0.13-0.2 (the patches read 0.31): the loop ended
+    14-22 % above the OCP. The readings are within 1-2 % of the truth, so what they read
+    bounds how far down a failure needs to take the map where the car drove. Where it
+    crashed, the blame decides: a floor there kept wall1 at mu 0.9 crashing on one spot lap
+    after lap (the crash read the full circle, and the floor undid the blame's lowering)."""
     a = problem.config.adapt
-    if not (a.read_floor > 0 and a.local_friction > 0 and a.identify_slip and slip_on(problem)):
+    if not (a.read_floor > 0 and a.identify_slip and slip_on(problem)):
         return cmap
     local, known = tyre_identification.local_mu(readings)
-    local = local.astype(mu.dtype)
-    patch = fitted & known & (local < a.local_friction * mu)
+    read = jnp.minimum(local.astype(mu.dtype), mu) * G
     cg, halfwidth = readings.cg.astype(mu.dtype), window_halfwidth(a.radius, a.map_resolution)
     circle = min_near(jnp.full(cmap.M.shape, jnp.inf, mu.dtype), cmap.origin, cmap.resolution,
-                      cg, local * G, patch, a.radius, halfwidth)
+                      cg, read, fitted & known, a.radius, halfwidth)
     if crashing is not None:        # -inf: no floor near the crash
         circle = min_near(circle, cmap.origin, cmap.resolution, cg,
                           jnp.full(crashing.shape, -jnp.inf, mu.dtype), crashing, a.radius, halfwidth)
     floor = a.read_floor * a.cap_share * circle
+    A, B = cmap.a_par_nominal.astype(mu.dtype), cmap.a_perp_nominal.astype(mu.dtype)
 
-    def floored(M, semi_axis):
-        return jnp.where(circle < jnp.inf, jnp.maximum(M, floor / semi_axis), M)
+    def floored(M, M_before, semi_axis):
+        return jnp.where(circle < jnp.inf, jnp.maximum(M, jnp.minimum(floor / semi_axis, M_before)), M)
 
-    return _per_channel(problem, cmap, floored, mu.dtype)
+    if cmap.split:
+        return cmap._replace(M=floored(cmap.M, before.M, A / jnp.asarray(a.par_share, mu.dtype)),
+                             M_perp=floored(cmap.M_perp, before.M_perp, B))
+    reach = jnp.maximum(A, B) if problem.combined else jnp.sqrt(A * A + B * B)
+    return cmap._replace(M=floored(cmap.M, before.M, reach))
 
 
 def crash_samples(problem: RacelineProblem, lap: sim.LapResult):
