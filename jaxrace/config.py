@@ -147,6 +147,8 @@ def _validate_vehicle_adapt(config: Config, source: str) -> None:
         raise ConfigError(f"{source}: [adapt] par_share must be in (0, 1], got {ad.par_share!r}")
     if not 0.0 <= ad.read_floor <= 1.0:
         raise ConfigError(f"{source}: [adapt] read_floor must be in [0, 1], got {ad.read_floor!r}")
+    if not 0.0 <= ad.floor_spare <= 5.0:
+        raise ConfigError(f"{source}: [adapt] floor_spare must be in [0, 5] s, got {ad.floor_spare!r}")
     if ad.start_on not in ("first", "clean"):
         raise ConfigError(f"{source}: [adapt] start_on must be 'first' or 'clean', got {ad.start_on!r}")
     if not 0.0 <= ad.crash_cut <= 5.0:

@@ -173,6 +173,8 @@ class AdaptConfig:
         its tyre readings below this share of the friction circle they read there (``cap_share``
         of it), nor below where the node was if that was lower; nodes near a crash excepted
         (``loop.floor_to_readings``; 0: off, the paper, where only the blame sizes a failure).
+      floor_spare: the nodes near the car's last this many seconds before a crash are spared
+        the floor [s] (there the blame's lowering stands).
       friction_start: after the first lap whose tyres were identified, if it did not crash,
         every corridor cell the blame left at or above the prior starts at this fraction of that
         friction circle (``loop.start_at_friction``; 0: off, the paper). The progressive
@@ -224,6 +226,7 @@ class AdaptConfig:
     par_share: float = 1.0
     local_friction: float = 0.7
     read_floor: float = 0.0
+    floor_spare: float = 0.5
     friction_start: float = 0.8
     start_on: str = "first"
     crash_cut: float = 0.1

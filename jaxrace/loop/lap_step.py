@@ -369,7 +369,7 @@ def step(problem: RacelineProblem, state: LoopState, friction: Grid):
     started = start_at_friction(problem, learned.cmap, slip_mu, fitted, start_now)
     capped = cap_to_friction(problem, started, slip_mu, fitted, readings)
     learned = learned._replace(cmap=floor_to_readings(problem, capped, cmap, slip_mu, fitted,
-                                                      readings, crash_samples(problem, lap)))
+                                                      readings, crash_samples(problem, lap, problem.config.adapt.floor_spare)))
     scale = jnp.where(learned.failed, state.progress_scale * g.failure_backoff, state.progress_scale)
     key = jax.random.fold_in(jax.random.PRNGKey(state.seed + lap_no), 0)
     theta, cma, history = replan(problem, state.theta, state.cma,

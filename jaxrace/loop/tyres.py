@@ -119,11 +119,12 @@ def floor_to_readings(problem: RacelineProblem, cmap: ConstraintMap, before: Con
     return cmap._replace(M=floored(cmap.M, before.M, reach))
 
 
-def crash_samples(problem: RacelineProblem, lap: sim.LapResult):
-    """(J,) bool: the samples of the last ``adapt.grip_window`` seconds before the lap's crash
-    (none if it did not crash)."""
+def crash_samples(problem: RacelineProblem, lap: sim.LapResult, seconds=None):
+    """(J,) bool: the samples of the last ``seconds`` (default ``adapt.grip_window``) before the
+    lap's crash, the last valid one included (none if it did not crash)."""
     s = problem.config.sim
-    window = max(int(round(problem.config.adapt.grip_window / (s.dt * s.substeps))), 1)
+    seconds = problem.config.adapt.grip_window if seconds is None else seconds
+    window = max(int(round(seconds / (s.dt * s.substeps))), 1)
     j = jnp.arange(lap.valid.shape[0])
     return lap.crashed & (j > lap.crash_index - window) & (j <= lap.crash_index)
 
