@@ -169,12 +169,12 @@ class AdaptConfig:
         the MPC's model the true friction at each horizon stage as well (an oracle test,
         2026-12-17) made every lap crash on four of five maps: the patches' crashes are not
         the MPC's model.
-      read_floor: after a lap whose tyres were identified, its update takes no map node near
-        its tyre readings below this share of the friction circle they read there (``cap_share``
-        of it), nor below where the node was if that was lower; nodes near a crash excepted
-        (``loop.floor_to_readings``; 0: off, the paper, where only the blame sizes a failure).
+      read_floor: after a lap whose tyres were identified, every map node near its tyre
+        readings is at least this share of the friction circle they read there (``cap_share``
+        of it), but for the nodes near a crash of the run (``loop.floor_to_readings``; 0: off,
+        the paper, where only the blame sizes a failure).
       floor_spare: the nodes near the car's last this many seconds before a crash are spared
-        the floor [s] (there the blame's lowering stands).
+        the floor for the rest of the run [s] (there the blame's lowering stands).
       friction_start: after the first lap whose tyres were identified, if it did not crash,
         every corridor cell the blame left at or above the prior starts at this fraction of that
         friction circle (``loop.start_at_friction``; 0: off, the paper). The progressive

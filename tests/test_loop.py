@@ -106,10 +106,13 @@ def test_checkpoint_round_trip(setup):
     wrong = dict(arrays, state_000=np.zeros(3))
     with pytest.raises(ValueError, match="shape"):
         loop.state_from_arrays(state, wrong)
-    # a checkpoint from before LoopState.started (its last leaf) loads with the flag unset
-    last = len(jax.tree_util.tree_leaves(state)) - 1
-    older = {k: v for k, v in arrays.items() if k != f"state_{last:03d}"}
-    assert not bool(loop.state_from_arrays(state, older)[0].started)
+    # a checkpoint from before LoopState.started and .crash_nodes (its last leaves) loads
+    # with the template's values
+    n = len(jax.tree_util.tree_leaves(state))
+    older = {k: v for k, v in arrays.items() if k not in (f"state_{n - 1:03d}", f"state_{n - 2:03d}")}
+    loaded = loop.state_from_arrays(state, older)[0]
+    assert not bool(loaded.started) and not np.asarray(loaded.crash_nodes).any()
+    np.testing.assert_array_equal(np.asarray(loaded.M), np.asarray(new.M))
     with pytest.raises(ValueError, match="state_000"):
         loop.state_from_arrays(state, {k: v for k, v in arrays.items() if k != "state_000"})
 
@@ -425,21 +428,19 @@ def test_local_friction_caps_the_nodes_near_a_patch_only(setup):
                                min(1.5, 1.1 * 9.81 / reach))
 
 
-def test_read_floor_bounds_what_a_lap_takes_off_the_nodes_near_its_readings(setup):
-    """``adapt.read_floor``: after the update a node within ``radius`` of usable readings is at
-    least the smaller of that share of the lowest circle read near it (the lap's fit mu where
-    a reading is higher) and its value before the lap; it is never raised above either; nodes
-    no reading reaches and nodes near the samples into a crash keep the update's value;
-    without a fit, or off, nothing changes. Node by node against distances computed here."""
+def test_read_floor_raises_the_nodes_near_readings_but_not_those_near_a_crash(setup):
+    """``adapt.read_floor``: a node within ``radius`` of usable readings is raised to that share
+    of the lowest circle read near it (the lap's fit mu where a reading is higher); M above
+    the floor, nodes no reading reaches and the ``spared`` nodes keep their value; without a
+    fit, or off, nothing changes. Node by node against distances computed here."""
     from jaxrace.tyre_identification import LOCAL_WINDOW, TyreReadings
     track, config, problem, state = setup
     cfg = dataclasses.replace(config, adapt=dataclasses.replace(config.adapt, read_floor=0.8))
     p = dataclasses.replace(problem, config=cfg)
     cmap = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), p.cmap)
     rng = np.random.default_rng(3)
-    M0 = rng.uniform(0.1, 1.6, cmap.M.shape)              # after the lap's update
-    Mb = rng.uniform(0.1, 1.6, cmap.M.shape)              # before the lap
-    before, cmap = cmap._replace(M=jnp.asarray(Mb)), cmap._replace(M=jnp.asarray(M0))
+    M0 = rng.uniform(0.1, 1.6, cmap.M.shape)
+    cmap = cmap._replace(M=jnp.asarray(M0))
     J = 40
     xy = np.asarray(track.xy)[::max(len(track.xy) // J, 1)][:J]
     inv = np.full(J, 1 / 1.2)                              # reads above the fit: the fit counts
@@ -447,8 +448,8 @@ def test_read_floor_bounds_what_a_lap_takes_off_the_nodes_near_its_readings(setu
     use = np.ones(J, bool)
     use[30:] = False                                      # no reading on the last samples
     readings = TyreReadings(jnp.asarray(inv), jnp.asarray(use), jnp.asarray(xy))
-    mu = jnp.asarray(1.1)
-    floored = np.asarray(loop.floor_to_readings(p, cmap, before, mu, jnp.asarray(True), readings).M)
+    mu, yes = jnp.asarray(1.1), jnp.asarray(True)
+    floored = np.asarray(loop.floor_to_readings(p, cmap, mu, yes, readings).M)
     reach = max(float(cmap.a_par_nominal), float(cmap.a_perp_nominal))
     nx, ny = cmap.M.shape
     nodes = np.asarray(cmap.origin) + float(cmap.resolution) * np.stack(
@@ -462,25 +463,50 @@ def test_read_floor_bounds_what_a_lap_takes_off_the_nodes_near_its_readings(setu
     reached, clear = d <= r - 1e-9, np.all(d > r + 1e-9, axis=-1)
     sure = np.any(reached, axis=-1) & np.all(reached | (d > r + 1e-9), axis=-1)
     circle = np.min(np.where(reached, read[None, None], np.inf), axis=-1)
-    expect = np.maximum(M0, np.minimum(0.8 * circle * 9.81 / reach, Mb))
+    expect = np.maximum(M0, 0.8 * circle * 9.81 / reach)
     np.testing.assert_allclose(floored[sure], expect[sure], rtol=1e-12)
     np.testing.assert_array_equal(floored[clear], M0[clear])
     raised = floored[sure] > M0[sure]
     assert raised.sum() > 10 and (~raised).sum() > 10
-    assert np.all(floored[sure][raised] <= np.maximum(Mb[sure][raised], M0[sure][raised]))
     assert np.isclose(floored[sure], 0.8 * 0.3 * 9.81 / reach).sum() > 2      # the patch's floor
-    # nodes near the samples on the way into a crash keep what the blame gave them
-    crashing = np.zeros(J, bool)
-    crashing[12:14] = True
-    near_crash = np.any(np.linalg.norm(nodes[:, :, None, :] - xy[crashing][None, None], axis=-1)
-                        <= r + 1e-9, axis=-1)
-    kept = np.asarray(loop.floor_to_readings(p, cmap, before, mu, jnp.asarray(True), readings,
-                                             jnp.asarray(crashing)).M)
-    np.testing.assert_array_equal(kept[near_crash], M0[near_crash])
-    assert (floored[near_crash] > M0[near_crash]).any()
-    np.testing.assert_array_equal(kept[~near_crash], floored[~near_crash])
+    assert np.isclose(floored[sure], 0.8 * 1.1 * 9.81 / reach).sum() > 2      # the fit's floor
+    spared = jnp.asarray(rng.uniform(size=cmap.M.shape) < 0.5)
+    kept = np.asarray(loop.floor_to_readings(p, cmap, mu, yes, readings, spared).M)
+    np.testing.assert_array_equal(kept[np.asarray(spared)], M0[np.asarray(spared)])
+    np.testing.assert_array_equal(kept[~np.asarray(spared)], floored[~np.asarray(spared)])
     np.testing.assert_array_equal(
-        np.asarray(loop.floor_to_readings(p, cmap, before, mu, jnp.asarray(False), readings).M), M0)
+        np.asarray(loop.floor_to_readings(p, cmap, mu, jnp.asarray(False), readings).M), M0)
     off = dataclasses.replace(p, config=config)
-    np.testing.assert_array_equal(
-        np.asarray(loop.floor_to_readings(off, cmap, before, mu, jnp.asarray(True), readings).M), M0)
+    np.testing.assert_array_equal(np.asarray(loop.floor_to_readings(off, cmap, mu, yes, readings).M), M0)
+
+
+def test_crash_nodes_are_the_nodes_near_the_car_before_its_crash(setup):
+    """``loop.crash_nodes``: the nodes within ``radius`` of the CoG (rear axle + lr along the
+    heading) of the samples of the last ``floor_spare`` seconds up to the crash; none without
+    a crash."""
+    from jaxrace.sim import LapResult
+    track, config, problem, state = setup
+    cmap = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), problem.cmap)
+    J = 60
+    xy = np.asarray(track.xy)[::max(len(track.xy) // J, 1)][:J]
+    psi = np.arctan2(np.gradient(xy[:, 1]), np.gradient(xy[:, 0]))
+    states = np.column_stack([xy, psi, np.zeros(J), np.full(J, 5.0)])
+    def lap(crashed, index):
+        return LapResult(t=jnp.zeros(J), states=jnp.asarray(states), inputs=jnp.zeros((J, 2)),
+                         e_hat=jnp.zeros(J), i_min=jnp.zeros(J, jnp.int32), valid=jnp.ones(J, bool),
+                         lap_completed=jnp.asarray(not crashed), lap_time=jnp.asarray(1.0),
+                         crashed=jnp.asarray(crashed), crash_index=jnp.asarray(index, jnp.int32),
+                         spun=jnp.asarray(False))
+    near = np.asarray(loop.crash_nodes(problem, cmap, lap(True, 40), jnp.float64, seconds=0.5))
+    period = config.sim.dt * config.sim.substeps
+    window = int(round(0.5 / period))
+    lr = problem.config.sim.lr
+    cg = xy + lr * np.column_stack([np.cos(psi), np.sin(psi)])
+    picked = cg[40 - window + 1:41]
+    nx, ny = cmap.M.shape
+    nodes = np.asarray(cmap.origin) + float(cmap.resolution) * np.stack(
+        np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij"), -1)
+    d = np.min(np.linalg.norm(nodes[:, :, None, :] - picked[None, None], axis=-1), axis=-1)
+    r = config.adapt.radius
+    assert near[d <= r - 1e-9].all() and not near[d > r + 1e-9].any() and near.sum() > 5
+    assert not np.asarray(loop.crash_nodes(problem, cmap, lap(False, -1), jnp.float64)).any()

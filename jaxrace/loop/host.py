@@ -185,6 +185,11 @@ def final_raceline(result: AdaptResult):
 
 # ----------------------------------------------------------------------------- checkpoints
 
+#: LoopState's last fields, added after checkpoints of the earlier layout were written
+#: (``started``, ``crash_nodes``): a checkpoint without them loads with the template's values.
+ADDED_LEAVES = 2
+
+
 def state_arrays(state: LoopState, laps: Sequence[Lap]) -> dict:
     """A LoopState and the laps so far as a flat dict of numpy arrays (for a checkpoint)."""
     leaves = jax.tree_util.tree_leaves(state)
@@ -203,8 +208,9 @@ def state_from_arrays(template: LoopState, arrays: dict) -> tuple[LoopState, lis
     new = []
     for i, leaf in enumerate(leaves):
         key = f"state_{i:03d}"
-        if key not in arrays and i == len(leaves) - 1 and f"state_{i - 1:03d}" in arrays:
-            new.append(jnp.asarray(leaf))       # LoopState.started, added after such checkpoints
+        first_added = len(leaves) - ADDED_LEAVES
+        if key not in arrays and i >= first_added and f"state_{first_added - 1:03d}" in arrays:
+            new.append(jnp.asarray(leaf))       # a LoopState field added after this checkpoint
             continue
         if key not in arrays:
             raise ValueError(f"checkpoint has no {key} (a loop state of another layout)")

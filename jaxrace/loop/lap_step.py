@@ -10,7 +10,7 @@ from jaxrace import cmaes, feedback, nurbs, sim, timing
 from jaxrace.constraint_map import ConstraintMap, lateral_scale_at, scale_at, split_map
 from jaxrace.feedback import FeedbackParams
 from jaxrace.grid import Grid
-from jaxrace.loop.tyres import (cap_to_friction, crash_samples, floor_to_readings, next_slip_mu,
+from jaxrace.loop.tyres import (cap_to_friction, crash_nodes, floor_to_readings, next_slip_mu,
                                 slip_on, start_at_friction, tyre_readings)
 from jaxrace.optimize import polish_per_stage, polish_stages
 from jaxrace.problem import (RacelineProblem, feedback_params, map_limits, mpc_weights, plant_params,
@@ -50,6 +50,8 @@ class LoopState(NamedTuple):
         ``jaxrace.tyre_identification``).
       started: () bool, the map was started at the identified friction circle
         (``loop.start_at_friction``, once per run).
+      crash_nodes: (NX, NY) bool, map nodes near a crash of the run so far (``loop.crash_nodes``;
+        ``adapt.read_floor`` spares them).
     """
 
     theta: jnp.ndarray
@@ -65,6 +67,7 @@ class LoopState(NamedTuple):
     V_perp: jnp.ndarray | None = None
     mpc_slip_mu: jnp.ndarray | None = None
     started: jnp.ndarray | None = None
+    crash_nodes: jnp.ndarray | None = None
 
 
 class LapRecord(NamedTuple):
@@ -135,7 +138,7 @@ def init_state(problem: RacelineProblem, theta, cma_state: cmaes.CMAState,
                      gains=loop_gains(cfg) if gains is None else gains,
                      M_perp=as_wide(cmap.M_perp), V_perp=as_wide(cmap.V_perp),
                      mpc_slip_mu=jnp.asarray(cfg.sim.mpc_slip_mu, wide),
-                     started=jnp.asarray(False))
+                     started=jnp.asarray(False), crash_nodes=jnp.zeros(cmap.M.shape, bool))
 
 
 def state_map(problem: RacelineProblem, state: LoopState) -> ConstraintMap:
@@ -368,8 +371,11 @@ def step(problem: RacelineProblem, state: LoopState, friction: Grid):
     start_now = start_lap(problem, state, lap_no, lap.crashed)
     started = start_at_friction(problem, learned.cmap, slip_mu, fitted, start_now)
     capped = cap_to_friction(problem, started, slip_mu, fitted, readings)
-    learned = learned._replace(cmap=floor_to_readings(problem, capped, cmap, slip_mu, fitted,
-                                                      readings, crash_samples(problem, lap, problem.config.adapt.floor_spare)))
+    spared = crash_nodes(problem, cmap, lap, slip_mu.dtype)
+    if state.crash_nodes is not None:
+        spared = spared | state.crash_nodes
+    learned = learned._replace(cmap=floor_to_readings(problem, capped, slip_mu, fitted, readings,
+                                                      spared))
     scale = jnp.where(learned.failed, state.progress_scale * g.failure_backoff, state.progress_scale)
     key = jax.random.fold_in(jax.random.PRNGKey(state.seed + lap_no), 0)
     theta, cma, history = replan(problem, state.theta, state.cma,
@@ -390,7 +396,7 @@ def step(problem: RacelineProblem, state: LoopState, friction: Grid):
     new = LoopState(theta=theta, cma=cma, M=learned.cmap.M, V=learned.cmap.V, progress_scale=scale,
                     lap=lap_no, generations=generations, seed=state.seed, gains=g,
                     M_perp=learned.cmap.M_perp, V_perp=learned.cmap.V_perp, mpc_slip_mu=slip_mu,
-                    started=_started(state) | (start_now & fitted))
+                    started=_started(state) | (start_now & fitted), crash_nodes=spared)
     return new, record
 
 

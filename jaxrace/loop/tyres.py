@@ -75,48 +75,58 @@ def cap_to_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
     return _per_channel(problem, cmap, capped, mu.dtype)
 
 
-def floor_to_readings(problem: RacelineProblem, cmap: ConstraintMap, before: ConstraintMap, mu,
-                      fitted, readings, crashing=None) -> ConstraintMap:
-    """The map ``cmap`` after a lap's update, with no node near the lap's tyre readings lowered
-    below ``adapt.read_floor`` of the friction circle they read there (0: off), nor below
-    its value in ``before`` (the map the lap was planned on) if that was lower: the floor
-    bounds what one lap's failures take off a node; it never raises one. Each channel of a
-    split map by its own semi-axis.
+def floor_to_readings(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted, readings,
+                      spared=None) -> ConstraintMap:
+    """The map with every node near the lap's tyre readings at least ``adapt.read_floor`` of the
+    friction circle they read there (``cap_share`` of it; 0: off), but for the nodes
+    ``spared`` (NX, NY) bool marks (``crash_nodes``: near a crash of the run). Each channel of
+    a split map by its own semi-axis.
 
     The circle at a node is that of the lowest rolling reading (``tyre_identification.
     local_mu``, at most the lap's fit ``mu``) of the samples within ``adapt.radius`` of it;
-    nodes no reading reaches, and nodes within ``radius`` of the samples ``crashing`` (J,)
-    marks (``crash_samples``: the car on its way into a crash), keep what the blame gave them.
+    nodes no reading reaches keep their M.
 
     Why: the blame lowers by how far the car slid, up to 6 m back along the lap and across
     the corridor. With two 0.22 patches, one failure after another took a region several
     metres wide, mostly of full grip, to M 0.13-0.2 (the patches read 0.31): the loop ended
     14-22 % above the OCP. The readings are within 1-2 % of the truth, so what they read
     bounds how far down a failure needs to take the map where the car drove. Where it
-    crashed, the blame decides: a floor there kept wall1 at mu 0.9 crashing on one spot lap
-    after lap (the crash read the full circle, and the floor undid the blame's lowering)."""
+    crashed, the blame decides: a floor there kept wall1 at mu 0.9 crashing on one spot
+    from lap 10 on (the crash read the full circle, and the floor undid the blame's
+    lowering every lap); a floor that only bounded each lap's lowering (never raising a
+    node) avoided that but kept two thirds of the patches' loss (5 maps x 2 seeds)."""
     a = problem.config.adapt
     if not (a.read_floor > 0 and a.identify_slip and slip_on(problem)):
         return cmap
     local, known = tyre_identification.local_mu(readings)
     read = jnp.minimum(local.astype(mu.dtype), mu) * G
-    cg, halfwidth = readings.cg.astype(mu.dtype), window_halfwidth(a.radius, a.map_resolution)
     circle = min_near(jnp.full(cmap.M.shape, jnp.inf, mu.dtype), cmap.origin, cmap.resolution,
-                      cg, read, fitted & known, a.radius, halfwidth)
-    if crashing is not None:        # -inf: no floor near the crash
-        circle = min_near(circle, cmap.origin, cmap.resolution, cg,
-                          jnp.full(crashing.shape, -jnp.inf, mu.dtype), crashing, a.radius, halfwidth)
+                      readings.cg.astype(mu.dtype), read, fitted & known, a.radius,
+                      window_halfwidth(a.radius, a.map_resolution))
     floor = a.read_floor * a.cap_share * circle
-    A, B = cmap.a_par_nominal.astype(mu.dtype), cmap.a_perp_nominal.astype(mu.dtype)
+    held = circle < jnp.inf
+    if spared is not None:
+        held = held & ~spared
 
-    def floored(M, M_before, semi_axis):
-        return jnp.where(circle < jnp.inf, jnp.maximum(M, jnp.minimum(floor / semi_axis, M_before)), M)
+    def floored(M, semi_axis):
+        return jnp.where(held, jnp.maximum(M, floor / semi_axis), M)
 
-    if cmap.split:
-        return cmap._replace(M=floored(cmap.M, before.M, A / jnp.asarray(a.par_share, mu.dtype)),
-                             M_perp=floored(cmap.M_perp, before.M_perp, B))
-    reach = jnp.maximum(A, B) if problem.combined else jnp.sqrt(A * A + B * B)
-    return cmap._replace(M=floored(cmap.M, before.M, reach))
+    return _per_channel(problem, cmap, floored, mu.dtype)
+
+
+def crash_nodes(problem: RacelineProblem, cmap: ConstraintMap, lap: sim.LapResult, dtype,
+                seconds=None):
+    """(NX, NY) bool: the map nodes within ``adapt.radius`` of the car's centre of gravity
+    over the last ``seconds`` (default ``adapt.floor_spare``) before the lap's crash (none
+    if it did not crash)."""
+    a, p = problem.config.adapt, plant_params(problem.config)
+    crashing = crash_samples(problem, lap, a.floor_spare if seconds is None else seconds)
+    x = jnp.asarray(lap.states, dtype)
+    cg = x[:, :2] + p.lr * jnp.stack([jnp.cos(x[:, 2]), jnp.sin(x[:, 2])], axis=-1)
+    near = min_near(jnp.zeros(cmap.M.shape, dtype), cmap.origin, cmap.resolution, cg,
+                    -jnp.ones(crashing.shape, dtype), crashing, a.radius,
+                    window_halfwidth(a.radius, a.map_resolution))
+    return near < 0
 
 
 def crash_samples(problem: RacelineProblem, lap: sim.LapResult, seconds=None):
