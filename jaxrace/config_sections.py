@@ -171,10 +171,12 @@ class AdaptConfig:
         the MPC's model.
       read_floor: after a lap whose tyres were identified, every map node near its tyre
         readings is at least this share of the friction circle they read there (``cap_share``
-        of it), but for the nodes near a crash of the run (``loop.floor_to_readings``; 0: off,
-        the paper, where only the blame sizes a failure).
+        of it), but for the nodes near a failure of the run, where the car reached ``e_th`` or
+        crashed (``loop.floor_to_readings``; 0: off, the paper, where only the blame sizes a
+        failure). The floor undoes what the blame region and the corridor spread carried to
+        where the car drove without failing.
       floor_spare: the nodes near the car's last this many seconds before a crash are spared
-        the floor for the rest of the run [s] (there the blame's lowering stands).
+        the floor for the rest of the run, too [s].
       friction_start: after the first lap whose tyres were identified, if it did not crash,
         every corridor cell the blame left at or above the prior starts at this fraction of that
         friction circle (``loop.start_at_friction``; 0: off, the paper). The progressive

@@ -106,12 +106,12 @@ def test_checkpoint_round_trip(setup):
     wrong = dict(arrays, state_000=np.zeros(3))
     with pytest.raises(ValueError, match="shape"):
         loop.state_from_arrays(state, wrong)
-    # a checkpoint from before LoopState.started and .crash_nodes (its last leaves) loads
+    # a checkpoint from before LoopState.started and .failure_nodes (its last leaves) loads
     # with the template's values
     n = len(jax.tree_util.tree_leaves(state))
     older = {k: v for k, v in arrays.items() if k not in (f"state_{n - 1:03d}", f"state_{n - 2:03d}")}
     loaded = loop.state_from_arrays(state, older)[0]
-    assert not bool(loaded.started) and not np.asarray(loaded.crash_nodes).any()
+    assert not bool(loaded.started) and not np.asarray(loaded.failure_nodes).any()
     np.testing.assert_array_equal(np.asarray(loaded.M), np.asarray(new.M))
     with pytest.raises(ValueError, match="state_000"):
         loop.state_from_arrays(state, {k: v for k, v in arrays.items() if k != "state_000"})
@@ -480,10 +480,10 @@ def test_read_floor_raises_the_nodes_near_readings_but_not_those_near_a_crash(se
     np.testing.assert_array_equal(np.asarray(loop.floor_to_readings(off, cmap, mu, yes, readings).M), M0)
 
 
-def test_crash_nodes_are_the_nodes_near_the_car_before_its_crash(setup):
-    """``loop.crash_nodes``: the nodes within ``radius`` of the CoG (rear axle + lr along the
-    heading) of the samples of the last ``floor_spare`` seconds up to the crash; none without
-    a crash."""
+def test_failure_nodes_are_the_nodes_near_the_car_where_it_failed(setup):
+    """``loop.failure_nodes``: the nodes within ``radius`` of the CoG (rear axle + lr along the
+    heading) of the failing samples and of the last ``floor_spare`` seconds up to the crash;
+    none without either."""
     from jaxrace.sim import LapResult
     track, config, problem, state = setup
     cmap = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), problem.cmap)
@@ -497,7 +497,8 @@ def test_crash_nodes_are_the_nodes_near_the_car_before_its_crash(setup):
                          lap_completed=jnp.asarray(not crashed), lap_time=jnp.asarray(1.0),
                          crashed=jnp.asarray(crashed), crash_index=jnp.asarray(index, jnp.int32),
                          spun=jnp.asarray(False))
-    near = np.asarray(loop.crash_nodes(problem, cmap, lap(True, 40), jnp.float64, seconds=0.5))
+    none = jnp.zeros(J, bool)
+    near = np.asarray(loop.failure_nodes(problem, cmap, lap(True, 40), none, jnp.float64, seconds=0.5))
     period = config.sim.dt * config.sim.substeps
     window = int(round(0.5 / period))
     lr = problem.config.sim.lr
@@ -509,4 +510,9 @@ def test_crash_nodes_are_the_nodes_near_the_car_before_its_crash(setup):
     d = np.min(np.linalg.norm(nodes[:, :, None, :] - picked[None, None], axis=-1), axis=-1)
     r = config.adapt.radius
     assert near[d <= r - 1e-9].all() and not near[d > r + 1e-9].any() and near.sum() > 5
-    assert not np.asarray(loop.crash_nodes(problem, cmap, lap(False, -1), jnp.float64)).any()
+    assert not np.asarray(loop.failure_nodes(problem, cmap, lap(False, -1), none, jnp.float64)).any()
+    failing = np.zeros(J, bool)
+    failing[[5, 20]] = True
+    at = np.asarray(loop.failure_nodes(problem, cmap, lap(False, -1), jnp.asarray(failing), jnp.float64))
+    d = np.min(np.linalg.norm(nodes[:, :, None, :] - cg[failing][None, None], axis=-1), axis=-1)
+    assert at[d <= r - 1e-9].all() and not at[d > r + 1e-9].any() and at.sum() > 2

@@ -28,4 +28,4 @@ from jaxrace.loop.lap_step import (LapRecord, Learned, LoopGains, LoopState, _ob
                                    arc_length_of, batch_step, cap_to_friction, drive, init_state, learn,
                                    loop_gains, planning_map, reference_of, replan, state_map,
                                    step, step_jit)
-from jaxrace.loop.tyres import crash_nodes, floor_to_readings, start_at_friction  # noqa: F401
+from jaxrace.loop.tyres import failure_nodes, floor_to_readings, start_at_friction  # noqa: F401

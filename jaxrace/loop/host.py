@@ -186,7 +186,7 @@ def final_raceline(result: AdaptResult):
 # ----------------------------------------------------------------------------- checkpoints
 
 #: LoopState's last fields, added after checkpoints of the earlier layout were written
-#: (``started``, ``crash_nodes``): a checkpoint without them loads with the template's values.
+#: (``started``, ``failure_nodes``): a checkpoint without them loads with the template's values.
 ADDED_LEAVES = 2
 
 

@@ -10,7 +10,7 @@ from jaxrace import cmaes, feedback, nurbs, sim, timing
 from jaxrace.constraint_map import ConstraintMap, lateral_scale_at, scale_at, split_map
 from jaxrace.feedback import FeedbackParams
 from jaxrace.grid import Grid
-from jaxrace.loop.tyres import (cap_to_friction, crash_nodes, floor_to_readings, next_slip_mu,
+from jaxrace.loop.tyres import (cap_to_friction, failure_nodes, floor_to_readings, next_slip_mu,
                                 slip_on, start_at_friction, tyre_readings)
 from jaxrace.optimize import polish_per_stage, polish_stages
 from jaxrace.problem import (RacelineProblem, feedback_params, map_limits, mpc_weights, plant_params,
@@ -50,8 +50,8 @@ class LoopState(NamedTuple):
         ``jaxrace.tyre_identification``).
       started: () bool, the map was started at the identified friction circle
         (``loop.start_at_friction``, once per run).
-      crash_nodes: (NX, NY) bool, map nodes near a crash of the run so far (``loop.crash_nodes``;
-        ``adapt.read_floor`` spares them).
+      failure_nodes: (NX, NY) bool, map nodes near a failure of the run so far
+        (``loop.failure_nodes``; ``adapt.read_floor`` spares them).
     """
 
     theta: jnp.ndarray
@@ -67,7 +67,7 @@ class LoopState(NamedTuple):
     V_perp: jnp.ndarray | None = None
     mpc_slip_mu: jnp.ndarray | None = None
     started: jnp.ndarray | None = None
-    crash_nodes: jnp.ndarray | None = None
+    failure_nodes: jnp.ndarray | None = None
 
 
 class LapRecord(NamedTuple):
@@ -138,7 +138,7 @@ def init_state(problem: RacelineProblem, theta, cma_state: cmaes.CMAState,
                      gains=loop_gains(cfg) if gains is None else gains,
                      M_perp=as_wide(cmap.M_perp), V_perp=as_wide(cmap.V_perp),
                      mpc_slip_mu=jnp.asarray(cfg.sim.mpc_slip_mu, wide),
-                     started=jnp.asarray(False), crash_nodes=jnp.zeros(cmap.M.shape, bool))
+                     started=jnp.asarray(False), failure_nodes=jnp.zeros(cmap.M.shape, bool))
 
 
 def state_map(problem: RacelineProblem, state: LoopState) -> ConstraintMap:
@@ -199,11 +199,13 @@ def arc_length_of(problem: RacelineProblem, xy) -> jnp.ndarray:
 
 
 class Learned(NamedTuple):
-    """Result of ``learn``: the new map, cells touched, whether the lap failed anywhere."""
+    """Result of ``learn``: the new map, cells touched, whether the lap failed anywhere, and
+    ``failing`` (J,) bool: the valid samples with a conservative (negative) error."""
 
     cmap: ConstraintMap
     cells_updated: jnp.ndarray
     failed: jnp.ndarray
+    failing: jnp.ndarray | None = None
 
 
 def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: sim.LapResult,
@@ -234,12 +236,14 @@ def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: si
                             utilisation=util if a.gate_by_utilisation else None,
                             conservative=(_grip_errors(problem, cmap, lap, a_par_max, a_perp_max)
                                           if grip else None))
-    failed = jnp.any(jnp.where(lap.valid, blamed.modulated < 0, False))
+    failing = lap.valid & (blamed.modulated < 0)
+    failed = jnp.any(failing)
     s_ref = arc_length_of(problem, ref.xy) if a.spread == "corridor" else None
     if not cmap.split:
         upd = _update_channel(problem, cmap.M, cmap.V, cmap, ref, blamed.error, blamed.measured,
                               s_ref, fb)
-        return Learned(cmap._replace(M=upd.M, V=upd.V), jnp.sum(upd.updated).astype(jnp.int32), failed)
+        return Learned(cmap._replace(M=upd.M, V=upd.V), jnp.sum(upd.updated).astype(jnp.int32), failed,
+                       failing)
     weights = feedback.channel_weights(*feedback.limit_shares(
         ref.speed, ref.curvature, ref.a_par, a_par_max, a_perp_max, problem.combined))
     new, cells = {}, jnp.zeros(cmap.M.shape, bool)
@@ -251,7 +255,7 @@ def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: si
                               blamed.measured & (weight > feedback.SHARE_MIN), s_ref, fb)
         new[name], cells = upd, cells | upd.updated
     return Learned(cmap._replace(M=new["par"].M, V=new["par"].V, M_perp=new["perp"].M,
-                                 V_perp=new["perp"].V), jnp.sum(cells).astype(jnp.int32), failed)
+                                 V_perp=new["perp"].V), jnp.sum(cells).astype(jnp.int32), failed, failing)
 
 
 def _update_channel(problem: RacelineProblem, M, V, cmap: ConstraintMap, ref: Reference, error,
@@ -371,9 +375,9 @@ def step(problem: RacelineProblem, state: LoopState, friction: Grid):
     start_now = start_lap(problem, state, lap_no, lap.crashed)
     started = start_at_friction(problem, learned.cmap, slip_mu, fitted, start_now)
     capped = cap_to_friction(problem, started, slip_mu, fitted, readings)
-    spared = crash_nodes(problem, cmap, lap, slip_mu.dtype)
-    if state.crash_nodes is not None:
-        spared = spared | state.crash_nodes
+    spared = failure_nodes(problem, cmap, lap, learned.failing, slip_mu.dtype)
+    if state.failure_nodes is not None:
+        spared = spared | state.failure_nodes
     learned = learned._replace(cmap=floor_to_readings(problem, capped, slip_mu, fitted, readings,
                                                       spared))
     scale = jnp.where(learned.failed, state.progress_scale * g.failure_backoff, state.progress_scale)
@@ -396,7 +400,7 @@ def step(problem: RacelineProblem, state: LoopState, friction: Grid):
     new = LoopState(theta=theta, cma=cma, M=learned.cmap.M, V=learned.cmap.V, progress_scale=scale,
                     lap=lap_no, generations=generations, seed=state.seed, gains=g,
                     M_perp=learned.cmap.M_perp, V_perp=learned.cmap.V_perp, mpc_slip_mu=slip_mu,
-                    started=_started(state) | (start_now & fitted), crash_nodes=spared)
+                    started=_started(state) | (start_now & fitted), failure_nodes=spared)
     return new, record
 
 

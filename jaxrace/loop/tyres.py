@@ -79,8 +79,8 @@ def floor_to_readings(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
                       spared=None) -> ConstraintMap:
     """The map with every node near the lap's tyre readings at least ``adapt.read_floor`` of the
     friction circle they read there (``cap_share`` of it; 0: off), but for the nodes
-    ``spared`` (NX, NY) bool marks (``crash_nodes``: near a crash of the run). Each channel of
-    a split map by its own semi-axis.
+    ``spared`` (NX, NY) bool marks (``failure_nodes``: near a failure of the run). Each
+    channel of a split map by its own semi-axis.
 
     The circle at a node is that of the lowest rolling reading (``tyre_identification.
     local_mu``, at most the lap's fit ``mu``) of the samples within ``adapt.radius`` of it;
@@ -90,11 +90,12 @@ def floor_to_readings(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
     the corridor. With two 0.22 patches, one failure after another took a region several
     metres wide, mostly of full grip, to M 0.13-0.2 (the patches read 0.31): the loop ended
     14-22 % above the OCP. The readings are within 1-2 % of the truth, so what they read
-    bounds how far down a failure needs to take the map where the car drove. Where it
-    crashed, the blame decides: a floor there kept wall1 at mu 0.9 crashing on one spot
-    from lap 10 on (the crash read the full circle, and the floor undid the blame's
-    lowering every lap); a floor that only bounded each lap's lowering (never raising a
-    node) avoided that but kept two thirds of the patches' loss (5 maps x 2 seeds)."""
+    bounds how far down a failure that the blame region or the corridor carried there needs
+    to take the map. Where the car itself failed, the blame decides: a floor there kept wall1
+    at mu 0.9 crashing on one spot from lap 10 on (the crash read the full circle, and the
+    floor undid the lowering of every warning before it); sparing only the nodes near
+    crashes still let it crash three times; a floor that only bounded each lap's lowering
+    (never raising a node) kept two thirds of the patches' loss (5 maps x 2 seeds)."""
     a = problem.config.adapt
     if not (a.read_floor > 0 and a.identify_slip and slip_on(problem)):
         return cmap
@@ -114,17 +115,17 @@ def floor_to_readings(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
     return _per_channel(problem, cmap, floored, mu.dtype)
 
 
-def crash_nodes(problem: RacelineProblem, cmap: ConstraintMap, lap: sim.LapResult, dtype,
-                seconds=None):
-    """(NX, NY) bool: the map nodes within ``adapt.radius`` of the car's centre of gravity
-    over the last ``seconds`` (default ``adapt.floor_spare``) before the lap's crash (none
-    if it did not crash)."""
+def failure_nodes(problem: RacelineProblem, cmap: ConstraintMap, lap: sim.LapResult, failing,
+                  dtype, seconds=None):
+    """(NX, NY) bool: the map nodes within ``adapt.radius`` of the car's centre of gravity at
+    the lap's ``failing`` (J,) samples (a conservative error, ``Learned.failing``) and over
+    the last ``seconds`` (default ``adapt.floor_spare``) before its crash, if it crashed."""
     a, p = problem.config.adapt, plant_params(problem.config)
-    crashing = crash_samples(problem, lap, a.floor_spare if seconds is None else seconds)
+    marked = failing | crash_samples(problem, lap, a.floor_spare if seconds is None else seconds)
     x = jnp.asarray(lap.states, dtype)
     cg = x[:, :2] + p.lr * jnp.stack([jnp.cos(x[:, 2]), jnp.sin(x[:, 2])], axis=-1)
     near = min_near(jnp.zeros(cmap.M.shape, dtype), cmap.origin, cmap.resolution, cg,
-                    -jnp.ones(crashing.shape, dtype), crashing, a.radius,
+                    -jnp.ones(marked.shape, dtype), marked, a.radius,
                     window_halfwidth(a.radius, a.map_resolution))
     return near < 0
 
