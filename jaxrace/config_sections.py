@@ -174,7 +174,9 @@ class AdaptConfig:
         of it), but for the nodes near a failure of the run, where the car reached ``e_th`` or
         crashed (``loop.floor_to_readings``; 0: off, the paper, where only the blame sizes a
         failure). The floor undoes what the blame region and the corridor spread carried to
-        where the car drove without failing.
+        where the car drove without failing. With the two 0.22 patches it took the gap to the
+        OCP from +6.4..+21.6 % to +1.9..+17.6 % (5 maps x 2 seeds x 15 laps, same crashes);
+        at uniform grip it moved the gaps by -1.5..+0.8 points without a crash more.
       floor_spare: the nodes near the car's last this many seconds before a crash are spared
         the floor for the rest of the run, too [s].
       friction_start: after the first lap whose tyres were identified, if it did not crash,
@@ -184,7 +186,9 @@ class AdaptConfig:
         OCP after 15 laps; from 0.8 of the circle -3.4 to +7.9 % with one crash in 225 laps
         (0.9: -4.4 to +6.6 %, but 9 crashes, 8 of them on wall1).
       start_on: which lap starts the map at ``friction_start`` (``loop.start_lap``):
-        "first" (lap 1, if it did not crash) or "clean" (the first lap that did not crash).
+        "first" (lap 1, if it did not crash) or "clean" (the first lap that did not crash: with
+        two patches lap 1 and 2 crash, and "first" left the rest of the track climbing from
+        the prior; 0.4-2.4 points faster on four of five maps there).
       crash_cut: the tyre readings leave out this much of a lap before a crash [s] (the
         last moments against the wall). The force balance reads a sliding car right: 0.5 s
         left out the whole patch on maps where the car crashed within half a second of
@@ -227,10 +231,10 @@ class AdaptConfig:
     cap_share: float = 1.0
     par_share: float = 1.0
     local_friction: float = 0.7
-    read_floor: float = 0.0
+    read_floor: float = 0.8
     floor_spare: float = 0.5
     friction_start: float = 0.8
-    start_on: str = "first"
+    start_on: str = "clean"
     crash_cut: float = 0.1
     error_point: str = "rear"
     conservative: str = "slide"

@@ -159,10 +159,10 @@ def _per_channel(problem: RacelineProblem, cmap: ConstraintMap, update, dtype) -
 
 def start_at_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
                       first) -> ConstraintMap:
-    """After the first lap (``first``: the loop passes "lap 1 and no crash") that gave a fit,
-    every cell of the corridor the blame left at or above the prior (M >= 1) starts at
-    ``adapt.friction_start`` of the identified friction circle ``mu g`` where that is higher
-    (each channel of a split map by its own semi-axis).
+    """After the lap that starts the map (``first``: ``loop.start_lap``, by default the run's
+    first lap without a crash), if it gave a fit, every cell of the corridor the blame left at
+    or above the prior (M >= 1) starts at ``adapt.friction_start`` of the identified friction
+    circle ``mu g`` where that is higher (each channel of a split map by its own semi-axis).
 
     Why: the progressive step raises M by a few per cent a lap (``w_plus``), so at high grip
     the loop was still 10 % above the OCP after 15 laps with every lap faster than the one
@@ -170,7 +170,7 @@ def start_at_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
     failures lowered keep their value, and the blame goes on from the new start. A first lap
     that crashed says the grip is not the uniform circle the fit reads (two patches: the start
     raised the second, unseen patch; a 0.9 start took the crashes from 27 to 40 in 150 laps),
-    so the loop then starts as the paper does."""
+    so the start waits for a lap without one (``adapt.start_on``)."""
     a = problem.config.adapt
     if not (a.friction_start > 0 and a.identify_slip and slip_on(problem)):
         return cmap
