@@ -476,7 +476,8 @@ def test_read_floor_raises_the_nodes_near_readings_but_not_those_near_a_crash(se
     np.testing.assert_array_equal(kept[~np.asarray(spared)], floored[~np.asarray(spared)])
     np.testing.assert_array_equal(
         np.asarray(loop.floor_to_readings(p, cmap, mu, jnp.asarray(False), readings).M), M0)
-    off = dataclasses.replace(p, config=config)
+    off = dataclasses.replace(p, config=dataclasses.replace(
+        cfg, adapt=dataclasses.replace(cfg.adapt, read_floor=0.0)))
     np.testing.assert_array_equal(np.asarray(loop.floor_to_readings(off, cmap, mu, yes, readings).M), M0)
 
 
