@@ -482,9 +482,8 @@ def test_read_floor_raises_the_nodes_near_readings_but_not_those_near_a_crash(se
 
 
 def test_failure_nodes_are_the_nodes_near_the_car_where_it_failed(setup):
-    """``loop.failure_nodes``: the nodes within ``radius`` of the CoG (rear axle + lr along the
-    heading) of the failing samples and of the last ``floor_spare`` seconds up to the crash;
-    none without either."""
+    """``loop.failure_nodes``: the nodes within ``radius`` of the CoG of the failing samples and
+    of the last ``floor_spare`` seconds up to the crash; none without either."""
     from jaxrace.sim import LapResult
     track, config, problem, state = setup
     cmap = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), problem.cmap)
@@ -499,11 +498,11 @@ def test_failure_nodes_are_the_nodes_near_the_car_where_it_failed(setup):
                          crashed=jnp.asarray(crashed), crash_index=jnp.asarray(index, jnp.int32),
                          spun=jnp.asarray(False))
     none = jnp.zeros(J, bool)
-    near = np.asarray(loop.failure_nodes(problem, cmap, lap(True, 40), none, jnp.float64, seconds=0.5))
-    period = config.sim.dt * config.sim.substeps
-    window = int(round(0.5 / period))
     lr = problem.config.sim.lr
     cg = xy + lr * np.column_stack([np.cos(psi), np.sin(psi)])
+    near = np.asarray(loop.failure_nodes(problem, cmap, lap(True, 40), none, jnp.asarray(cg), seconds=0.5))
+    period = config.sim.dt * config.sim.substeps
+    window = int(round(0.5 / period))
     picked = cg[40 - window + 1:41]
     nx, ny = cmap.M.shape
     nodes = np.asarray(cmap.origin) + float(cmap.resolution) * np.stack(
@@ -511,9 +510,9 @@ def test_failure_nodes_are_the_nodes_near_the_car_where_it_failed(setup):
     d = np.min(np.linalg.norm(nodes[:, :, None, :] - picked[None, None], axis=-1), axis=-1)
     r = config.adapt.radius
     assert near[d <= r - 1e-9].all() and not near[d > r + 1e-9].any() and near.sum() > 5
-    assert not np.asarray(loop.failure_nodes(problem, cmap, lap(False, -1), none, jnp.float64)).any()
+    assert not np.asarray(loop.failure_nodes(problem, cmap, lap(False, -1), none, jnp.asarray(cg))).any()
     failing = np.zeros(J, bool)
     failing[[5, 20]] = True
-    at = np.asarray(loop.failure_nodes(problem, cmap, lap(False, -1), jnp.asarray(failing), jnp.float64))
+    at = np.asarray(loop.failure_nodes(problem, cmap, lap(False, -1), jnp.asarray(failing), jnp.asarray(cg)))
     d = np.min(np.linalg.norm(nodes[:, :, None, :] - cg[failing][None, None], axis=-1), axis=-1)
     assert at[d <= r - 1e-9].all() and not at[d > r + 1e-9].any() and at.sum() > 2

@@ -333,8 +333,8 @@ def _observed_range(cmap: ConstraintMap, V0: float):
 
 
 def _started(state: LoopState):
-    """Whether the run's map was started at the friction circle (a state without the flag,
-    from an older checkpoint, counts as started after its first lap)."""
+    """Whether the run's map was started at the friction circle (a state built without the
+    flag counts as started after its first lap)."""
     return state.lap >= 1 if state.started is None else state.started
 
 
@@ -375,9 +375,10 @@ def step(problem: RacelineProblem, state: LoopState, friction: Grid):
     start_now = start_lap(problem, state, lap_no, lap.crashed)
     started = start_at_friction(problem, learned.cmap, slip_mu, fitted, start_now)
     capped = cap_to_friction(problem, started, slip_mu, fitted, readings)
-    spared = failure_nodes(problem, cmap, lap, learned.failing, slip_mu.dtype)
-    if state.failure_nodes is not None:
-        spared = spared | state.failure_nodes
+    spared = state.failure_nodes
+    if problem.config.adapt.read_floor > 0:    # the floor spares the nodes near any failure
+        spared = failure_nodes(problem, cmap, lap, learned.failing, readings.cg.astype(slip_mu.dtype))
+        spared = spared if state.failure_nodes is None else spared | state.failure_nodes
     learned = learned._replace(cmap=floor_to_readings(problem, capped, slip_mu, fitted, readings,
                                                       spared))
     scale = jnp.where(learned.failed, state.progress_scale * g.failure_backoff, state.progress_scale)

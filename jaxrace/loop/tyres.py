@@ -116,16 +116,15 @@ def floor_to_readings(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
 
 
 def failure_nodes(problem: RacelineProblem, cmap: ConstraintMap, lap: sim.LapResult, failing,
-                  dtype, seconds=None):
-    """(NX, NY) bool: the map nodes within ``adapt.radius`` of the car's centre of gravity at
-    the lap's ``failing`` (J,) samples (a conservative error, ``Learned.failing``) and over
-    the last ``seconds`` (default ``adapt.floor_spare``) before its crash, if it crashed."""
-    a, p = problem.config.adapt, plant_params(problem.config)
+                  cg, seconds=None):
+    """(NX, NY) bool: the map nodes within ``adapt.radius`` of the car's centre of gravity
+    ``cg`` (J, 2) [m] (``TyreReadings.cg``) at the lap's ``failing`` (J,) samples (a
+    conservative error, ``Learned.failing``) and over the last ``seconds`` (default
+    ``adapt.floor_spare``) before its crash, if it crashed."""
+    a = problem.config.adapt
     marked = failing | crash_samples(problem, lap, a.floor_spare if seconds is None else seconds)
-    x = jnp.asarray(lap.states, dtype)
-    cg = x[:, :2] + p.lr * jnp.stack([jnp.cos(x[:, 2]), jnp.sin(x[:, 2])], axis=-1)
-    near = min_near(jnp.zeros(cmap.M.shape, dtype), cmap.origin, cmap.resolution, cg,
-                    -jnp.ones(marked.shape, dtype), marked, a.radius,
+    near = min_near(jnp.zeros(cmap.M.shape, cg.dtype), cmap.origin, cmap.resolution, cg,
+                    -jnp.ones(marked.shape, cg.dtype), marked, a.radius,
                     window_halfwidth(a.radius, a.map_resolution))
     return near < 0
 
