@@ -169,14 +169,13 @@ class AdaptConfig:
         the MPC's model the true friction at each horizon stage as well (an oracle test,
         2026-12-17) made every lap crash on four of five maps: the patches' crashes are not
         the MPC's model.
-      read_floor: after a lap whose tyres were identified, every map node near its tyre
-        readings is at least this share of the friction circle they read there (``cap_share``
-        of it), but for the nodes near a failure of the run, where the car reached ``e_th`` or
-        crashed (``loop.floor_to_readings``; 0: off, the paper, where only the blame sizes a
-        failure). The floor undoes what the blame region and the corridor spread carried to
-        where the car drove without failing. With the two 0.22 patches it took the gap to the
-        OCP from +6.4..+21.6 % to +1.9..+17.6 % (5 maps x 2 seeds x 15 laps, same crashes);
-        at uniform grip it moved the gaps by -1.5..+0.8 points without a crash more.
+      read_floor: after a lap whose tyre readings found a patch (a rolling reading below
+        ``local_friction`` of the fit), every map node near its readings is at least this share
+        of the friction circle they read there (``cap_share`` of it), but for the nodes near a
+        failure of the run, where the car reached ``e_th`` or crashed (``loop.floor_to_readings``;
+        0: off, the paper, where only the blame sizes a failure). It undoes what the blame
+        region and the corridor spread carried from a patch to where the car drove without
+        failing. FLOOR_FIGURES
       floor_spare: the nodes near the car's last this many seconds before a crash are spared
         the floor for the rest of the run, too [s].
       friction_start: after the first lap whose tyres were identified, if it did not crash,

@@ -429,10 +429,11 @@ def test_local_friction_caps_the_nodes_near_a_patch_only(setup):
 
 
 def test_read_floor_raises_the_nodes_near_readings_but_not_those_near_a_crash(setup):
-    """``adapt.read_floor``: a node within ``radius`` of usable readings is raised to that share
-    of the lowest circle read near it (the lap's fit mu where a reading is higher); M above
-    the floor, nodes no reading reaches and the ``spared`` nodes keep their value; without a
-    fit, or off, nothing changes. Node by node against distances computed here."""
+    """``adapt.read_floor``: on a lap that read a patch, a node within ``radius`` of usable
+    readings is raised to that share of the lowest circle read near it (the lap's fit mu where
+    a reading is higher); M above the floor, nodes no reading reaches and the ``spared`` nodes
+    keep their value; without a fit, without a patch, or off, nothing changes. Node by node
+    against distances computed here."""
     from jaxrace.tyre_identification import LOCAL_WINDOW, TyreReadings
     track, config, problem, state = setup
     cfg = dataclasses.replace(config, adapt=dataclasses.replace(config.adapt, read_floor=0.8))
@@ -476,6 +477,10 @@ def test_read_floor_raises_the_nodes_near_readings_but_not_those_near_a_crash(se
     np.testing.assert_array_equal(kept[~np.asarray(spared)], floored[~np.asarray(spared)])
     np.testing.assert_array_equal(
         np.asarray(loop.floor_to_readings(p, cmap, mu, jnp.asarray(False), readings).M), M0)
+    # readings without a patch (all above local_friction of the fit): no floor at all
+    uniform = TyreReadings(jnp.asarray(np.full(J, 1 / 1.05)), jnp.asarray(use), jnp.asarray(xy))
+    np.testing.assert_array_equal(
+        np.asarray(loop.floor_to_readings(p, cmap, mu, yes, uniform).M), M0)
     off = dataclasses.replace(p, config=dataclasses.replace(
         cfg, adapt=dataclasses.replace(cfg.adapt, read_floor=0.0)))
     np.testing.assert_array_equal(np.asarray(loop.floor_to_readings(off, cmap, mu, yes, readings).M), M0)

@@ -77,10 +77,11 @@ def cap_to_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
 
 def floor_to_readings(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted, readings,
                       spared=None) -> ConstraintMap:
-    """The map with every node near the lap's tyre readings at least ``adapt.read_floor`` of the
-    friction circle they read there (``cap_share`` of it; 0: off), but for the nodes
-    ``spared`` (NX, NY) bool marks (``failure_nodes``: near a failure of the run). Each
-    channel of a split map by its own semi-axis.
+    """On a lap whose readings found a patch (a rolling reading below ``adapt.local_friction``
+    of the fit ``mu``), the map with every node near the lap's tyre readings at least
+    ``adapt.read_floor`` of the friction circle they read there (``cap_share`` of it; 0: off),
+    but for the nodes ``spared`` (NX, NY) bool marks (``failure_nodes``: near a failure of
+    the run). Each channel of a split map by its own semi-axis.
 
     The circle at a node is that of the lowest rolling reading (``tyre_identification.
     local_mu``, at most the lap's fit ``mu``) of the samples within ``adapt.radius`` of it;
@@ -95,17 +96,23 @@ def floor_to_readings(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
     at mu 0.9 crashing on one spot from lap 10 on (the crash read the full circle, and the
     floor undid the lowering of every warning before it); sparing only the nodes near
     crashes still let it crash three times; a floor that only bounded each lap's lowering
-    (never raising a node) kept two thirds of the patches' loss (5 maps x 2 seeds)."""
+    (never raising a node) kept two thirds of the patches' loss (5 maps x 2 seeds). Only
+    with a patch: under uniform grip the blame region puts a failure's cause upstream of it
+    (the braking before a corner), and undoing that made kidney at mu 1.1 crash on laps 4
+    and 5 of the README's first command."""
     a = problem.config.adapt
     if not (a.read_floor > 0 and a.identify_slip and slip_on(problem)):
         return cmap
     local, known = tyre_identification.local_mu(readings)
-    read = jnp.minimum(local.astype(mu.dtype), mu) * G
+    local = local.astype(mu.dtype)
+    # only on a lap whose readings found a patch (those local_friction caps): under uniform
+    # grip a failure's cause may lie upstream, where the blame region put it
+    patch = jnp.any(fitted & known & (local < a.local_friction * mu))
     circle = min_near(jnp.full(cmap.M.shape, jnp.inf, mu.dtype), cmap.origin, cmap.resolution,
-                      readings.cg.astype(mu.dtype), read, fitted & known, a.radius,
-                      window_halfwidth(a.radius, a.map_resolution))
+                      readings.cg.astype(mu.dtype), jnp.minimum(local, mu) * G, fitted & known,
+                      a.radius, window_halfwidth(a.radius, a.map_resolution))
     floor = a.read_floor * a.cap_share * circle
-    held = circle < jnp.inf
+    held = patch & (circle < jnp.inf)
     if spared is not None:
         held = held & ~spared
 
