@@ -90,13 +90,13 @@ def floor_to_readings(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
     Why: the blame lowers by how far the car slid, up to 6 m back along the lap and across
     the corridor. With two 0.22 patches, one failure after another took a region several
     metres wide, mostly of full grip, to M 0.13-0.2 (the patches read 0.31): the loop ended
-    14-22 % above the OCP. The readings are within 1-2 % of the truth, so what they read
+    6-22 % above the OCP. The readings are within 1-2 % of the truth, so what they read
     bounds how far down a failure that the blame region or the corridor carried there needs
     to take the map. Where the car itself failed, the blame decides: a floor there kept wall1
     at mu 0.9 crashing on one spot from lap 10 on (the crash read the full circle, and the
     floor undid the lowering of every warning before it); sparing only the nodes near
     crashes still let it crash three times; a floor that only bounded each lap's lowering
-    (never raising a node) kept two thirds of the patches' loss (5 maps x 2 seeds). Only
+    (never raising a node) did about as well (within 2.4 points, 5 maps x 2 seeds). Only
     with a patch: under uniform grip the blame region puts a failure's cause upstream of it
     (the braking before a corner), and undoing that made kidney at mu 1.1 crash on laps 4
     and 5 of the README's first command."""
