@@ -175,7 +175,7 @@ class AdaptConfig:
         failure of the run, where the car reached ``e_th`` or crashed (``loop.floor_to_readings``;
         0: off, the paper, where only the blame sizes a failure). It undoes what the blame
         region and the corridor spread carried from a patch to where the car drove without
-        failing. With the two 0.22 patches it took the gap to the OCP from +6.4..+21.6 % to
+        failing (so it needs ``local_friction`` > 0). With the two 0.22 patches it took the gap to the OCP from +6.4..+21.6 % to
         +1.5..+17.8 % (5 maps x 2 seeds x 15 laps, the same crashes). Applied at uniform grip
         as well it gained 1-2 points on wall1 but made kidney at mu 1.1 crash twice.
       floor_spare: the nodes near the car's last this many seconds before a crash are spared

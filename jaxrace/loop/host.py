@@ -205,10 +205,9 @@ def state_from_arrays(template: LoopState, arrays: dict) -> tuple[LoopState, lis
 
     Raises ValueError naming the first leaf whose shape differs."""
     leaves, treedef = jax.tree_util.tree_flatten(template)
-    new = []
+    new, first_added = [], len(leaves) - ADDED_LEAVES
     for i, leaf in enumerate(leaves):
         key = f"state_{i:03d}"
-        first_added = len(leaves) - ADDED_LEAVES
         if key not in arrays and i >= first_added and f"state_{first_added - 1:03d}" in arrays:
             new.append(jnp.asarray(leaf))       # a LoopState field added after this checkpoint
             continue

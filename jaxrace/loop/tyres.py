@@ -40,6 +40,16 @@ def next_slip_mu(problem: RacelineProblem, readings, slip_mu):
     return fit.mu.astype(slip_mu.dtype), fit.fitted
 
 
+def patch_readings(problem: RacelineProblem, readings, mu, fitted):
+    """(local (J,), known (J,), patch (J,)): the rolling friction reading of each sample
+    (``tyre_identification.local_mu``, in ``mu``'s dtype), where it is known, and where it
+    reads a patch: below ``adapt.local_friction`` of the lap's fit ``mu`` (none if that is 0
+    or the lap gave no fit)."""
+    local, known = tyre_identification.local_mu(readings)
+    local, known = local.astype(mu.dtype), fitted & known
+    return local, known, known & (local < problem.config.adapt.local_friction * mu)
+
+
 def cap_to_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
                     readings=None) -> ConstraintMap:
     """The map with no limit beyond the friction circle ``mu g`` of the identified tyres
@@ -60,9 +70,8 @@ def cap_to_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
         return cmap
     grip, patch = a.cap_share * mu * G, None
     if readings is not None and a.local_friction > 0:
-        local, known = tyre_identification.local_mu(readings)
-        patch = fitted & known & (local < a.local_friction * mu)
-        local_grip = a.cap_share * local.astype(mu.dtype) * G
+        local, _, patch = patch_readings(problem, readings, mu, fitted)
+        local_grip = a.cap_share * local * G
         halfwidth = window_halfwidth(a.radius, a.map_resolution)
 
     def capped(M, semi_axis):
@@ -103,16 +112,14 @@ def floor_to_readings(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
     a = problem.config.adapt
     if not (a.read_floor > 0 and a.identify_slip and slip_on(problem)):
         return cmap
-    local, known = tyre_identification.local_mu(readings)
-    local = local.astype(mu.dtype)
-    # only on a lap whose readings found a patch (those local_friction caps): under uniform
-    # grip a failure's cause may lie upstream, where the blame region put it
-    patch = jnp.any(fitted & known & (local < a.local_friction * mu))
+    local, known, patch = patch_readings(problem, readings, mu, fitted)
     circle = min_near(jnp.full(cmap.M.shape, jnp.inf, mu.dtype), cmap.origin, cmap.resolution,
-                      readings.cg.astype(mu.dtype), jnp.minimum(local, mu) * G, fitted & known,
+                      readings.cg.astype(mu.dtype), jnp.minimum(local, mu) * G, known,
                       a.radius, window_halfwidth(a.radius, a.map_resolution))
     floor = a.read_floor * a.cap_share * circle
-    held = patch & (circle < jnp.inf)
+    # only on a lap that read a patch: under uniform grip a failure's cause may lie
+    # upstream, where the blame region put it
+    held = jnp.any(patch) & (circle < jnp.inf)
     if spared is not None:
         held = held & ~spared
 
@@ -136,11 +143,10 @@ def failure_nodes(problem: RacelineProblem, cmap: ConstraintMap, lap: sim.LapRes
     return near < 0
 
 
-def crash_samples(problem: RacelineProblem, lap: sim.LapResult, seconds=None):
-    """(J,) bool: the samples of the last ``seconds`` (default ``adapt.grip_window``) before the
-    lap's crash, the last valid one included (none if it did not crash)."""
+def crash_samples(problem: RacelineProblem, lap: sim.LapResult, seconds):
+    """(J,) bool: the samples of the last ``seconds`` before the lap's crash, the last valid
+    one included (none if it did not crash)."""
     s = problem.config.sim
-    seconds = problem.config.adapt.grip_window if seconds is None else seconds
     window = max(int(round(seconds / (s.dt * s.substeps))), 1)
     j = jnp.arange(lap.valid.shape[0])
     return lap.crashed & (j > lap.crash_index - window) & (j <= lap.crash_index)
@@ -152,7 +158,7 @@ def _per_channel(problem: RacelineProblem, cmap: ConstraintMap, update, dtype) -
     acceleration M = 1 grants [m/s^2] (the ellipse's larger semi-axis, the box's corner).
 
     A split map's longitudinal channel gets ``A / adapt.par_share``: every circle ``update``
-    grants it (the cap, the start) is then that share of the circle. Why: braking hard
+    grants it (the cap, the start, the floor) is then that share of the circle. Why: braking hard
     unloads the ST car's rear axle (0.42 of its load at 8.8 m/s^2), so braking on the circle
     into a corner takes it past its critical speed, where turning on the circle does not."""
     A, B = cmap.a_par_nominal.astype(dtype), cmap.a_perp_nominal.astype(dtype)
