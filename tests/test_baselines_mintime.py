@@ -1,4 +1,6 @@
 """Minimum-time OCP against analytic laps, the speed profile on its own path, and the other baselines."""
+import warnings
+
 import numpy as np
 import pytest
 
@@ -6,7 +8,7 @@ from jaxrace.baselines.mincurv import mincurv
 from jaxrace.baselines.mintime import mintime
 from jaxrace.baselines.speed_profile import Limits, centerline_result, speed_profile_xy
 from jaxrace.grid import Grid, bilinear
-from jaxrace.track import Track
+from jaxrace.track import Track, TrackWarning
 
 BOX = Limits(v_max=10.0, a_par_max=5.0, a_perp_max=7.0)
 ELLIPSE = BOX._replace(friction="ellipse")
@@ -124,3 +126,95 @@ def test_bad_input_is_named():
         mintime(ring(5.0, 0.5), BOX, 0.3, walls="polygon")
     with pytest.raises(ValueError, match="friction"):
         mintime(ring(5.0, 0.5), BOX._replace(friction="round"), 0.3)
+
+
+def square_with_walls(corner_radius, half=3.0, half_width=0.9, wall=1.0, ds=0.05, res=0.05):
+    """A square lap (centerline half-size ``half``, corners rounded to ``corner_radius``) in a
+    square-annulus room: the SDF is the analytic distance to the walls |x|,|y| = half -+ wall
+    (sharp corners), as a map's, and the widths ``half_width`` are conservative (from_arrays
+    narrows them where they exceed the corner radius). A corner of radius 0.3 m with the
+    inner wall 1 m away is the kink of a real map's centerline: the car may pass beyond its
+    centre of curvature."""
+    a, r = half - corner_radius, corner_radius
+    pts = []
+    for k, (cx, cy) in enumerate([(a, a), (-a, a), (-a, -a), (a, -a)]):
+        th = k * np.pi / 2 + np.linspace(0, np.pi / 2, max(int(np.pi / 2 * r / ds), 2), endpoint=False)
+        pts.append(np.c_[cx + r * np.cos(th), cy + r * np.sin(th)])
+        p0 = np.array([cx, cy]) + r * np.array([np.cos(th[0] + np.pi / 2), np.sin(th[0] + np.pi / 2)])
+        p1 = np.array([[-a, a], [-a, -a], [a, -a], [a, a]][k]) + (p0 - [cx, cy])
+        m = int(np.linalg.norm(p1 - p0) / ds)
+        pts.append(p0 + np.linspace(0, 1, m, endpoint=False)[:, None] * (p1 - p0))
+    xy = np.vstack(pts)
+    g = np.arange(-half - wall - 0.5, half + wall + 0.5 + 1e-9, res)
+    gx, gy = np.meshgrid(g, g, indexing="ij")
+
+    def outside_box(h):   # signed distance to the square |x|, |y| <= h (> 0 outside)
+        qx, qy = np.abs(gx) - h, np.abs(gy) - h
+        return np.hypot(np.maximum(qx, 0), np.maximum(qy, 0)) + np.minimum(np.maximum(qx, qy), 0)
+
+    sdf = np.minimum(-outside_box(half + wall), outside_box(half - wall))
+    with warnings.catch_warnings():   # the widths narrowed at a tight corner (TrackWarning)
+        warnings.simplefilter("ignore", TrackWarning)
+        return Track.from_arrays(xy, np.full(len(xy), half_width), np.full(len(xy), half_width),
+                                 name=f"square_r{corner_radius}", sdf=sdf,
+                                 sdf_origin=np.array([g[0], g[0]]), sdf_resolution=res)
+
+
+def chord_time(xy, v):
+    """The lap time of nodes xy at speeds v: chord / mean speed, summed over the closed lap."""
+    seg = np.linalg.norm(np.diff(np.vstack([xy, xy[:1]]), axis=0), axis=1)
+    vv = np.append(v, v[0])
+    return float(np.sum(seg / (0.5 * (vv[1:] + vv[:-1]))))
+
+
+def test_path_lap_time_of_a_regular_polygon():
+    """N nodes on a circle at constant speed: N chords of 2 R sin(pi / N) at v."""
+    from jaxrace.baselines.mintime import path_lap_time
+    th = np.arange(12) / 12 * 2 * np.pi
+    xy = 3.0 * np.c_[np.cos(th), np.sin(th)]
+    chord = 6.0 * np.sin(np.pi / 12)
+    assert path_lap_time(xy, np.full(12, 2.0)) == pytest.approx(12 * chord / 2.0, rel=1e-12)
+    v = 1.0 + np.arange(12) % 2    # 1, 2, 1, 2 ...: every chord at mean speed 1.5
+    assert path_lap_time(xy, v) == pytest.approx(12 * chord / 1.5, rel=1e-12)
+
+
+def test_sdf_frame_past_a_tight_corner_is_consistent():
+    """The SDF walls let the car pass beyond the kinked centerline's centre of curvature
+    (the centerline's frame folds there: the old OCP reported -6.06 s for a path of 8.09 s).
+    On the smoothed reference line the lap equals its own path's chord time (0.5 %), the
+    frame never folds, the nodes keep the margin, and the lap equals the one on a smooth
+    centerline through the same room (the frame must not change the optimum)."""
+    track = square_with_walls(0.3)
+    # the corner's centre of curvature is (2.7, 2.7); the room is free (with the margin) beyond it
+    assert float(bilinear(track.sdf, track.sdf_origin, track.sdf_resolution, np.array([2.4, 2.4]))) > 0.3
+    kinked = mintime(track, BOX, 0.3, step=0.25, walls="sdf")
+    assert kinked.info["frame_smoothing_m"] > 0
+    assert kinked.info["path_lap_time"] == pytest.approx(chord_time(kinked.xy, kinked.v), rel=1e-12)
+    assert kinked.lap_time == pytest.approx(kinked.info["path_lap_time"], rel=5e-3)
+    nk = kinked.info["n"] * kinked.info["kappa"]
+    assert nk.max() <= 0.85 + 1e-6 and kinked.info["max_n_kappa"] == pytest.approx(nk.max())
+    x, y = np.abs(kinked.xy).T   # the analytic room: 2 <= max(|x|, |y|) <= 4, less the margin
+    inner = np.hypot(np.maximum(x - 2.0, 0), np.maximum(y - 2.0, 0))
+    assert np.all(np.maximum(x, y) <= 4.0 - 0.3 + 1e-3) and np.all(inner >= 0.3 - 2e-3)
+    smooth = mintime(square_with_walls(1.0), BOX, 0.3, step=0.25, walls="sdf")
+    assert smooth.lap_time == pytest.approx(smooth.info["path_lap_time"], rel=5e-3)
+    assert kinked.lap_time == pytest.approx(smooth.lap_time, rel=5e-3)
+    # the grip factor is carried into the smoothed frame (per track point; v_max not reached)
+    half = mintime(track, BOX, 0.3, step=0.25, walls="sdf", scale=np.full(track.n_points, 0.5))
+    assert half.lap_time == pytest.approx(kinked.lap_time * np.sqrt(2), rel=1e-3)
+
+
+def test_guard_alone_keeps_the_centerline_frame_from_folding():
+    """Without the smoothing (frame_nk=None) the guard n kappa <= nk_max holds the car on
+    the near side of the kink's centre of curvature: a positive lap, close to its path's
+    time (the trapezoid is coarse where the frame is compressed 7-fold), and no faster than
+    the smoothed frame, which may use the room the guard closes."""
+    track = square_with_walls(0.3)
+    guarded = mintime(track, BOX, 0.3, step=0.25, walls="sdf", frame_nk=None, nk_max=0.85)
+    assert guarded.info["frame_smoothing_m"] == 0.0 and guarded.info["guard_active"] > 0
+    assert np.max(guarded.info["n"] * guarded.info["kappa"]) <= 0.85 + 1e-6
+    assert guarded.lap_time == pytest.approx(guarded.info["path_lap_time"], rel=2e-2)
+    free = mintime(track, BOX, 0.3, step=0.25, walls="sdf")
+    assert guarded.lap_time > free.lap_time
+    with pytest.raises(ValueError, match="nk_max"):
+        mintime(track, BOX, 0.3, walls="sdf", nk_max=1.0)
