@@ -1,4 +1,4 @@
-"""Which stage of the static optimiser earns its place: CMA-ES only, polish only, both (issue 17).
+"""Which stage of the static optimiser earns its place: CMA-ES, the optax polish, the IPOPT polish (issue 17).
 
 On each shared map at ``--n-control auto`` (the settings of ``static_maps.py``: a_par 5, a_perp 7
 m/s^2 box limits, v_max 10 m/s, 0.3 m margin), the static optimiser with the budgets below, each
@@ -26,32 +26,38 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("JAXRACE_SHARED_TRACKS", ROOT.parent / "shared" / "tracks"))
 RESULTS = ROOT / "benchmarks" / "results"
 MAPS = ("f1_aut", "wall1", "Operngasse_9", "levine", "JFR_racingv5")
-#: name: (CMA-ES generations, polish steps). generations >= 1 (the config's minimum): one
-#: generation of CMA-ES is "no CMA-ES" (it keeps the first curve unless a sample beats it).
+#: name: (CMA-ES generations, optax polish steps, ``optimizer.nlp_refine``: 0 = no IPOPT
+#: polish). generations >= 1 (the config's minimum): one generation of CMA-ES is "no CMA-ES"
+#: (it keeps the first curve unless a sample beats it).
 VARIANTS = {
-    "default": (300, 5000),
-    "cma_only": (300, 0),
-    "cma_only_1000": (1000, 0),
-    "polish_only": (1, 5000),
-    "polish_only_15000": (1, 15000),
-    "cma_100_polish": (100, 5000),
-    "cma_300_polish_15000": (300, 15000),
+    "default": (300, 5000, 4),
+    "no_ipopt": (300, 5000, 0),
+    "polish_ipopt": (1, 5000, 4),
+    "cma_ipopt": (300, 0, 4),
+    "ipopt_only": (1, 0, 4),
+    "cma_only": (300, 0, 0),
+    "cma_only_1000": (1000, 0, 0),
+    "polish_only": (1, 5000, 0),
+    "polish_only_15000": (1, 15000, 0),
+    "cma_100_polish": (100, 5000, 0),
+    "cma_300_polish_15000": (300, 15000, 0),
 }
 
 
-def config_for(track: Track, generations: int, polish_steps: int):
+def config_for(track: Track, generations: int, polish_steps: int, nlp_refine: int):
     """The static_maps.py configuration with the given stage budgets."""
     n_control, n_samples = suggest_resolution(track)
     return load(None, {"vehicle": {"v_max": 10.0, "a_par": 5.0, "a_perp": 7.0, "margin": 0.3},
                        "optimizer": {"generations": generations, "polish_steps": polish_steps,
-                                     "n_control": n_control, "n_samples": n_samples}})
+                                     "n_control": n_control, "n_samples": n_samples,
+                                     "nlp_refine": nlp_refine}})
 
 
-def run_variant(track: Track, generations: int, polish_steps: int) -> dict:
+def run_variant(track: Track, generations: int, polish_steps: int, nlp_refine: int) -> dict:
     """One static optimisation: lap time, feasibility, wall time [s]."""
     t0 = time.perf_counter()
-    result = optimize.optimize(RacelineProblem.create(config_for(track, generations, polish_steps),
-                                                      track))
+    config = config_for(track, generations, polish_steps, nlp_refine)
+    result = optimize.optimize(RacelineProblem.create(config, track))
     wall = time.perf_counter() - t0
     return dict(lap_time_s=float(result.lap_time), feasible=bool(result.check.feasible),
                 min_clearance_m=float(result.check.min_clearance),
@@ -89,20 +95,31 @@ def main() -> None:
     for name in args.maps:
         track = Track.from_map(SHARED / f"{name}.yaml")
         t0 = time.perf_counter()
-        run_variant(track, 2, 20)       # warm-up: compiles every program the variants use
+        run_variant(track, 2, 20, 4)    # warm-up: compiles every program the variants use
         print(f"{name}: warm-up {time.perf_counter() - t0:.1f} s", flush=True)
         for v in args.variants:
             row = dict(map=name, variant=v, generations=VARIANTS[v][0], polish_steps=VARIANTS[v][1],
-                       **run_variant(track, *VARIANTS[v]))
+                       nlp_refine=VARIANTS[v][2], **run_variant(track, *VARIANTS[v]))
             if ocp.get(name):
                 row["ocp_lap_time_s"] = ocp[name]
                 row["gap_to_ocp_pct"] = 100.0 * (row["lap_time_s"] / ocp[name] - 1.0)
             rows.append(row)
             print(json.dumps(row), flush=True)
-        RESULTS.mkdir(parents=True, exist_ok=True)
-        (RESULTS / "stage_ablation.json").write_text(json.dumps(rows, indent=2))
-        (RESULTS / "stage_ablation.md").write_text(markdown(rows, args.variants))
+        _save(rows)
     print(markdown(rows, args.variants))
+
+
+def _save(rows: list) -> None:
+    """Write the rows into stage_ablation.json/.md: a rerun replaces its (map, variant) rows
+    only, and the table shows every variant measured so far."""
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    path = RESULTS / "stage_ablation.json"
+    mine = {(r["map"], r["variant"]) for r in rows}
+    old = json.loads(path.read_text()) if path.is_file() else []
+    merged = [r for r in old if (r["map"], r["variant"]) not in mine] + rows
+    path.write_text(json.dumps(merged, indent=2))
+    variants = [v for v in VARIANTS if any(r["variant"] == v for r in merged)]
+    (RESULTS / "stage_ablation.md").write_text(markdown(merged, variants))
 
 
 if __name__ == "__main__":

@@ -50,7 +50,8 @@ INFORMATIONAL = frozenset({"track_name", "jaxrace_version", "saved", "note", "sc
 BUDGET_KEYS: dict[str, tuple[str, ...]] = {
     # a static run continues with more generations or polish; block only sets how often
     # progress/checkpoints happen (generation g always samples with fold_in(key, g))
-    "optimize": ("optimizer.generations", "optimizer.block", "optimizer.polish_steps"),
+    "optimize": ("optimizer.generations", "optimizer.block", "optimizer.polish_steps",
+                 "optimizer.nlp_refine", "optimizer.nlp_rounds", "optimizer.nlp_per_span"),
     # the closed loop continues with more laps; the static phase (optimizer.*) is done and
     # every lap so far used generations_per_lap / polish_steps, so those must match
     "adapt": ("adapt.laps", "optimizer.block"),

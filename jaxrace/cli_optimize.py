@@ -20,9 +20,16 @@ def _static_phase(problem, out, resume: bool, prefix: str, stop=None):
     result = optimize.optimize(problem, callback=lambda p: printer(p) or bool(stop and stop()),
                                checkpoint=out / "checkpoint.npz", resume=resume)
     printer.close()
-    if o.polish_steps > 0:
+    if o.polish_steps > 0:   # the polished line's time: the IPOPT polish's start, or the result's
+        polished = result.check.lap_time_opt if result.nlp is None else result.nlp.start_lap_time
         print(f"polish: {o.polish_steps} Adam steps, lap {result.cma_lap_time:.3f} s -> "
-              f"{result.check.lap_time_opt:.3f} s", file=sys.stderr)
+              f"{polished:.3f} s", file=sys.stderr)
+    if result.nlp is not None:
+        nlp = result.nlp
+        print(f"IPOPT polish: {problem.spec.n_control} -> {nlp.spec.n_control} control points, "
+              f"{sum(r['kept'] for r in nlp.rounds)} of {len(nlp.rounds)} rounds kept, lap (dense) "
+              f"{nlp.start_lap_time:.3f} s -> {nlp.lap_time:.3f} s, {nlp.wall_time:.1f} s",
+              file=sys.stderr)
     print(f"{prefix}: {result.generations} generations, {result.wall_time:.1f} s "
           f"(first block incl. compile {printer.first_block_s or 0.0:.1f} s)", file=sys.stderr)
     return result

@@ -29,7 +29,8 @@ _SECTIONS = {"vehicle": VehicleConfig, "optimizer": OptimizerConfig, "adapt": Ad
              "sim": SimConfig}
 _POSITIVE = {
     "vehicle": {"v_max", "a_par", "a_perp", "wheelbase", "delta_max"},
-    "optimizer": {"n_samples", "sigma0", "std_control", "generations", "block", "dense_factor"},
+    "optimizer": {"n_samples", "sigma0", "std_control", "generations", "block", "dense_factor",
+                  "nlp_per_span"},
     "adapt": {"map_resolution", "e_th", "e_max", "R", "V0", "radius", "M_max", "max_region",
               "grip_window"},
     "sim": {"dt", "substeps", "lap_budget", "mpc_horizon", "mpc_dt", "mpc_iterations", "lr",
@@ -39,7 +40,7 @@ _POSITIVE = {
 _NONNEGATIVE = {
     "vehicle": {"margin"},
     "optimizer": {"popsize", "std_weight", "std_knot", "lambda_dist", "lambda_curv", "seed",
-                  "polish_steps"},
+                  "polish_steps", "nlp_refine", "nlp_rounds"},
     "adapt": {"laps", "generations_per_lap", "polish_steps", "w_plus", "Q", "M_min",
               "relative_progress", "explore"},
     "sim": {"q_pos", "q_head", "q_v", "r_da", "r_ddd", "r_a", "r_dd", "w_bound", "mpc_slip_mu", "mpc_slip_heading", "disturbance_gain", "disturbance_lateral", "disturbance_yaw", "v_switch",

@@ -69,6 +69,12 @@ class OptimizerConfig:
       polish_steps: optax gradient steps after CMA-ES (0: none).
       dtype: "float32" or "float64" for the objective.
       init: path the first curve follows: "mincurv" (minimum curvature) or "centerline".
+      nlp_refine: the IPOPT polish after the optax one (``jaxrace.optimize_nlp``) splits every
+        span into this many (more control points, the same curve), capped at one control
+        point per ``optimize_nlp.MIN_SPACING`` m of lap; 1: the same control points; 0: no
+        IPOPT polish. The closed loop (``problem.loop_config``) runs it only at 1 or 0.
+      nlp_rounds: IPOPT rounds (walls and map re-linearised at the new curve each round).
+      nlp_per_span: samples per span of the refined curve in the IPOPT polish.
     """
 
     n_control: int = 24
@@ -88,6 +94,9 @@ class OptimizerConfig:
     polish_steps: int = 5000
     dtype: str = "float32"
     init: str = "mincurv"
+    nlp_refine: int = 4
+    nlp_rounds: int = 2
+    nlp_per_span: int = 8
 
 
 @dataclass(frozen=True)

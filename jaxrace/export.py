@@ -102,6 +102,11 @@ def raceline_summary(result, track) -> dict:
         "generations": result.generations,
         "stop_reason": result.stop_reason,
         "wall_time_s": result.wall_time,
+        "n_control": int(result.spec.n_control),
+        "ipopt_polish": None if getattr(result, "nlp", None) is None else {
+            "start_lap_time_s": result.nlp.start_lap_time, "lap_time_s": result.nlp.lap_time,
+            "n_control": int(result.nlp.spec.n_control), "rounds": result.nlp.rounds,
+            "wall_time_s": result.nlp.wall_time},
     }
 
 

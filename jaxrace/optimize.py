@@ -9,13 +9,16 @@
 3. an optax polish (``polish``) on a soft-max version of the time scaling: the hard
    max has a gradient at one sample only, the soft max at every sample near the
    binding limit;
-4. the dense re-check at ``dense_factor`` times the samples (``dense_check``).
+4. the IPOPT polish (``jaxrace.optimize_nlp``, ``optimizer.nlp_refine``): the time scaling
+   as hard constraints on a refined curve with more control points;
+5. the dense re-check at ``dense_factor`` times the samples (``dense_check``).
 
 Nothing here prints or writes files: progress goes to a callback, files to
 ``jaxrace.export``.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 import warnings
@@ -31,6 +34,7 @@ from jaxrace.constraint_map import ConstraintMap, scale_at
 from jaxrace.grid import bilinear
 from jaxrace.min_curvature import mincurv
 from jaxrace.objective import ObjectiveParams, objective_terms, penalties
+from jaxrace.optimize_nlp import nlp_factor, nlp_polish
 from jaxrace.problem import (RacelineProblem, first_curve, map_limits, speed_limits, terms,
                              wide_dtype)
 
@@ -101,6 +105,9 @@ class RacelineResult(NamedTuple):
       history: (G,) best cost per generation; evaluations, generations: CMA-ES counts.
       wall_time: seconds; stop_reason: CMA-ES stop reason; cma_state: final CMAState (warm starts).
       constraint_map: the map it was optimised on; config: the Config.
+      nlp: the IPOPT polish's ``optimize_nlp.NlpPolishResult`` (None when it is off); the
+        result's ``spec`` is then the refined one (``theta`` has its 4 n' entries), while
+        ``cma_state`` stays at the CMA-ES dimension.
     """
 
     theta: np.ndarray
@@ -120,6 +127,7 @@ class RacelineResult(NamedTuple):
     cma_state: Any
     constraint_map: ConstraintMap
     config: Any
+    nlp: Any = None
 
 
 # ----------------------------------------------------------------------------- first curve
@@ -143,33 +151,51 @@ def initial_theta(problem: RacelineProblem, cmap: ConstraintMap | None = None,
 
 # ----------------------------------------------------------------------------- dense check
 
+def _dense_arrays(theta, spec: nurbs.NurbsSpec, n_opt: int, n_dense: int, combined: bool,
+                  v_max, cmap: ConstraintMap, sdf_values, sdf_origin, sdf_resolution) -> dict:
+    """The array work of ``dense_check`` (one compiled program per layout, not one per op):
+    lap times at the optimiser's and the dense samples, and the dense profiles at the latter."""
+    coarse = nurbs.evaluate(theta, spec, n_opt)
+    a_par, a_perp = map_limits(cmap, coarse.c)
+    T_opt = timing.lap_time(coarse.d1, coarse.d2, a_par, a_perp, v_max, combined)
+    dense = nurbs.evaluate(theta, spec, n_dense)
+    a_par, a_perp = map_limits(cmap, dense.c)
+    T_dense = timing.lap_time(dense.d1, dense.d2, a_par, a_perp, v_max, combined)
+    prof = timing.profiles(dense.d1, dense.d2, a_par, a_perp, v_max, T=T_opt, combined=combined)
+    at_T = timing.profiles(dense.d1, dense.d2, a_par, a_perp, v_max, T=T_dense, combined=combined)
+    return {"T_opt": T_opt, "T_dense": T_dense, "max_ratio_at_opt": jnp.max(prof.ratios),
+            "c": dense.c, "speed1": jnp.linalg.norm(dense.d1, axis=1),
+            "sdf": bilinear(sdf_values, sdf_origin, sdf_resolution, dense.c),
+            "kappa": jnp.abs(nurbs.curvature(dense.d1, dense.d2)), "m": scale_at(cmap, dense.c),
+            "v": at_T.v, "a_par": jnp.abs(at_T.a_par), "a_perp": jnp.abs(at_T.a_perp)}
+
+
+_dense_arrays_jit = jax.jit(_dense_arrays, static_argnums=(1, 2, 3, 4))
+
+
 def dense_check(problem: RacelineProblem, theta, cmap: ConstraintMap | None = None) -> DenseCheck:
     """Re-check limits, clearance and curvature at ``dense_samples(problem)`` samples."""
     cmap = problem.cmap if cmap is None else cmap
     spec, config = problem.spec, problem.config
-    S = config.optimizer.n_samples
     v = config.vehicle
-    theta = jnp.asarray(theta, wide_dtype())
-    coarse = nurbs.evaluate(theta, spec, S)
-    a_par, a_perp = map_limits(cmap, coarse.c)
-    T_opt = float(timing.lap_time(coarse.d1, coarse.d2, a_par, a_perp, v.v_max, v.combined))
-    n_dense = dense_samples(problem)
-    dense = nurbs.evaluate(theta, spec, n_dense)
-    a_par, a_perp = map_limits(cmap, dense.c)
-    T_dense = float(timing.lap_time(dense.d1, dense.d2, a_par, a_perp, v.v_max, v.combined))
-    prof = timing.profiles(dense.d1, dense.d2, a_par, a_perp, v.v_max, T=T_opt, combined=v.combined)
-    at_T = timing.profiles(dense.d1, dense.d2, a_par, a_perp, v.v_max, T=T_dense, combined=v.combined)
-    speed1 = np.linalg.norm(np.asarray(dense.d1), axis=1)
-    s_of = np.concatenate([[0.0], np.cumsum(0.5 * (speed1[1:] + speed1[:-1]) / n_dense)])
+    dt = wide_dtype()
     track = problem.track
-    sdf = np.asarray(bilinear(jnp.asarray(track.sdf), jnp.asarray(track.sdf_origin),
-                              float(track.sdf_resolution), dense.c))
-    kappa = np.abs(np.asarray(nurbs.curvature(dense.d1, dense.d2)))
+    n_dense = dense_samples(problem)
+    arr = _dense_arrays_jit(jnp.asarray(theta, dt), spec, config.optimizer.n_samples, n_dense,
+                            bool(v.combined), jnp.asarray(v.v_max, dt),
+                            jax.tree_util.tree_map(lambda a: jnp.asarray(a, dt), cmap),
+                            jnp.asarray(track.sdf, dt), jnp.asarray(track.sdf_origin, dt),
+                            jnp.asarray(track.sdf_resolution, dt))
+    arr = {k: np.asarray(a) for k, a in arr.items()}
+    T_opt, T_dense = float(arr["T_opt"]), float(arr["T_dense"])
+    speed1 = arr["speed1"]
+    s_of = np.concatenate([[0.0], np.cumsum(0.5 * (speed1[1:] + speed1[:-1]) / n_dense)])
+    sdf, kappa = arr["sdf"], arr["kappa"]
     min_clear, max_kappa = float(sdf.min()), float(kappa.max())
     i_clear, i_kappa = int(np.argmin(sdf)), int(np.argmax(kappa))
     violations = []
     if min_clear < v.margin - CLEARANCE_TOL:
-        xy = np.asarray(dense.c[i_clear])
+        xy = arr["c"][i_clear]
         violations.append(f"clearance {min_clear:.3f} m < margin {v.margin:.3f} m at "
                           f"({xy[0]:.2f}, {xy[1]:.2f}), s = {s_of[i_clear]:.2f} m")
     if max_kappa > v.kappa_max * (1 + CURVATURE_TOL):
@@ -177,17 +203,13 @@ def dense_check(problem: RacelineProblem, theta, cmap: ConstraintMap | None = No
                           f"s = {s_of[i_kappa]:.2f} m")
     if not math.isfinite(T_dense):
         violations.append("lap time is not finite")
-    m = np.asarray(scale_at(jax.tree_util.tree_map(lambda a: jnp.asarray(a, dense.c.dtype), cmap),
-                            dense.c))
     nominal = {}
-    for name, value, limit in (("v", np.asarray(at_T.v), v.v_max),
-                               ("a_par", np.abs(np.asarray(at_T.a_par)), v.a_par),
-                               ("a_perp", np.abs(np.asarray(at_T.a_perp)), v.a_perp)):
-        k = int(np.argmax(value))
-        nominal[name] = {"ratio": float(value[k] / limit), "s_m": float(s_of[k])}
+    for name, limit in (("v", v.v_max), ("a_par", v.a_par), ("a_perp", v.a_perp)):
+        k = int(np.argmax(arr[name]))
+        nominal[name] = {"ratio": float(arr[name][k] / limit), "s_m": float(s_of[k])}
     limits = {"model": v.limits, "a_par": v.a_par, "a_perp": v.a_perp, "v_max": v.v_max,
-              "map_min": float(m.min()), "map_max": float(m.max())}
-    return DenseCheck(n_dense, T_dense, T_opt, float(jnp.max(prof.ratios)), min_clear, v.margin,
+              "map_min": float(arr["m"].min()), "map_max": float(arr["m"].max())}
+    return DenseCheck(n_dense, T_dense, T_opt, float(arr["max_ratio_at_opt"]), min_clear, v.margin,
                       max_kappa, v.kappa_max, not violations, violations, limits, nominal,
                       {"clearance_s_m": float(s_of[i_clear]), "curvature_s_m": float(s_of[i_kappa])})
 
@@ -233,8 +255,13 @@ def optimize(problem: RacelineProblem, cmap: ConstraintMap | None = None, *, the
     cma_T = terms(problem, theta, cmap)["T"]
     if o.polish_steps > 0:
         theta = polish(problem, theta, cmap)
+    nlp = None
+    if o.nlp_refine > 0:
+        nlp = nlp_polish(problem, theta, cmap, factor=nlp_factor(problem), per_span=o.nlp_per_span,
+                         rounds=o.nlp_rounds)
+        theta, problem = nlp.theta, dataclasses.replace(problem, spec=nlp.spec)
     t = terms(problem, theta, cmap)
-    check = dense_check(problem, theta, cmap)
+    check = dense_check(problem, theta, cmap) if nlp is None else nlp.check
     if not check.feasible:
         warnings.warn(f"raceline of {problem.track.name} violates the dense check: "
                       + "; ".join(check.violations))
@@ -244,7 +271,7 @@ def optimize(problem: RacelineProblem, cmap: ConstraintMap | None = None, *, the
                           history=np.asarray(res.history), evaluations=int(res.evaluations),
                           generations=int(res.generations),
                           wall_time=time.perf_counter() - t_start, stop_reason=res.stop_reason,
-                          cma_state=res.state, constraint_map=cmap, config=config)
+                          cma_state=res.state, constraint_map=cmap, config=config, nlp=nlp)
 
 
 def _is_file(path) -> bool:

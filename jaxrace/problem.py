@@ -156,7 +156,12 @@ def lap_steps(config: Config, lap_time: float) -> int:
 
 def loop_config(config: Config) -> Config:
     """The config the closed loop plans with: ``vehicle.limits`` set from ``adapt.limits``
-    (unless that is "vehicle")."""
+    (unless that is "vehicle"), and ``optimizer.nlp_refine`` above 1 set to 0: the loop's
+    CMA-ES continues from the static raceline at the spec's dimension, which a refined curve
+    (more control points) would not have."""
+    o = config.optimizer
+    if o.nlp_refine > 1:
+        config = dataclasses.replace(config, optimizer=dataclasses.replace(o, nlp_refine=0))
     lim = config.adapt.limits
     if lim == "vehicle" or lim == config.vehicle.limits:
         return config
@@ -345,7 +350,8 @@ class RacelineProblem:
 #: Config keys that no jitted function reads from the static config: budgets and names
 #: (used on the host) and the loop's gains (carried as arrays in ``loop.LoopGains``).
 TRACE_FREE_KEYS = {
-    "optimizer": ("generations", "seed", "polish_steps", "block"),
+    "optimizer": ("generations", "seed", "polish_steps", "block", "nlp_refine", "nlp_rounds",
+                  "nlp_per_span"),
     "adapt": ("laps", "scenario", "explore", "e_th", "w_plus", "w_minus", "R", "Q", "M_min",
               "M_max", "e_max", "relative_progress", "failure_backoff"),
 }
