@@ -138,3 +138,12 @@ def test_refinement_is_capped_and_the_loop_keeps_its_dimension(annulus, monkeypa
     assert loop_config(problem.config).optimizer.nlp_refine == 0
     one = load(None, {"optimizer": {"nlp_refine": 1}})
     assert loop_config(one).optimizer.nlp_refine == 1
+
+
+def test_a_refined_raceline_cannot_start_the_loop(annulus):
+    from jaxrace.loop import init_state
+
+    _, problem, theta = annulus
+    refined, _ = refine(theta, problem.spec, 2)
+    with pytest.raises(ValueError, match="loop_config"):
+        init_state(problem, refined, None)

@@ -123,6 +123,11 @@ def init_state(problem: RacelineProblem, theta, cma_state: cmaes.CMAState,
                generations: int = 0) -> LoopState:
     """The loop's state after the static phase: raceline ``theta`` (4n,) and its CMA-ES state
     on the nominal map (M = 1, V = V0); ``generations``: those of the static phase."""
+    if jnp.shape(theta)[-1] != problem.spec.size:
+        raise ValueError(f"init_state: the raceline has {jnp.shape(theta)[-1]} parameters, the loop's "
+                         f"NURBS {problem.spec.size}: a static raceline refined by the IPOPT polish "
+                         "cannot start the loop; build the problem from problem.loop_config(config), "
+                         "which turns optimizer.nlp_refine off")
     wide = wide_dtype()
     cfg = problem.config
     cmap = problem.cmap
