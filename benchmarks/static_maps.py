@@ -65,6 +65,24 @@ def _num(value, fmt: str, unit: str = "") -> str:
     return "-" if value is None else f"{value:{fmt}}{unit}"
 
 
+def markdown(rows: list) -> list:
+    """The table of static_maps.md (one line per row)."""
+    lines = ["| map | length [m] | ours [s] | before the IPOPT polish [s] | control points | feasible | "
+             "OCP (kappa_max) here [s] | gap | issue optimum [s] | gap | centerline [s] | "
+             "generations | wall [s] (IPOPT) | wall per m [s] |",
+             "| --- |" + " --- |" * 13]
+    for r in rows:
+        nlp = r.get("nlp_start_lap_time_s")
+        lines.append(f"| {r['map']} | {r['length_m']:.0f} | {r['lap_time_s']:.3f} | "
+                     f"{_num(nlp, '.3f')} | {r['n_control']} -> {r.get('nlp_n_control') or r['n_control']} | "
+                     f"{r['feasible']} | {r['ocp_lap_time_s']:.3f} ({r.get('ocp_walls', 'sdf')}) | "
+                     f"{r['gap_to_ocp_pct']:+.2f} % | {_num(r['issue_optimum_s'], '.2f')} | "
+                     f"{_num(r['gap_to_issue_optimum_pct'], '+.1f', ' %')} | "
+                     f"{r['centerline_lap_time_s']:.2f} | {r['generations']} | {r['wall_s']:.0f} "
+                     f"({_num(r.get('nlp_wall_s'), '.0f')}) | {r['wall_s'] / r['length_m']:.2f} |")
+    return lines
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--maps", nargs="*", default=list(REFERENCE))
@@ -124,15 +142,7 @@ def main() -> None:
     names = {r["map"] for r in rows}
     rows = [r for r in old if r["map"] not in names] + rows   # a rerun replaces its rows only
     (out / "static_maps.json").write_text(json.dumps(rows, indent=2))
-    lines = ["| map | length [m] | ours [s] | feasible | OCP (kappa_max) here [s] | gap | issue optimum [s] | gap | centerline [s] | generations | wall [s] | wall per m [s] |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for r in rows:
-        lines.append(f"| {r['map']} | {r['length_m']:.0f} | {r['lap_time_s']:.2f} | {r['feasible']} | "
-                     f"{r['ocp_lap_time_s']:.2f} ({r.get('ocp_walls', 'sdf')}) | "
-                     f"{r['gap_to_ocp_pct']:+.1f} % | {_num(r['issue_optimum_s'], '.2f')} | "
-                     f"{_num(r['gap_to_issue_optimum_pct'], '+.1f', ' %')} | "
-                     f"{r['centerline_lap_time_s']:.2f} | {r['generations']} | {r['wall_s']:.0f} | "
-                     f"{r['wall_s'] / r['length_m']:.2f} |")
+    lines = markdown(rows)
     (out / "static_maps.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -54,8 +54,9 @@ MIN_SPACING = 0.3
 MAX_CONTROL = 256
 #: Trust region of each round [m]: the largest move of a control point from the round's start.
 TRUST_REGION = (0.3, 0.1)
-#: IPOPT's tolerance and iteration budget per round.
-IPOPT_TOL = 1e-9
+#: IPOPT's tolerance and iteration budget per round (1e-6: the lap time of 1e-9 to 1e-4 s on
+#: Operngasse_9, in 4.6 s instead of 7.2 s).
+IPOPT_TOL = 1e-6
 IPOPT_MAX_ITER = 500
 #: IPOPT return statuses after which the next round may start from the round's curve.
 SOLVED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
