@@ -183,64 +183,99 @@ class RoundLimits(NamedTuple):
     grad0: np.ndarray
 
 
-def _constraints(R, P, tau, T0: float, c0: np.ndarray, q: float, lim: RoundLimits):
+class RoundNlp(NamedTuple):
+    """The NLP of ``nlp_polish``, built once and solved every round (``build_nlp``).
+
+    Attributes:
+      solver: the casadi IPOPT solver (x = (Px, Py, T / T0), parameters ``PARAMETERS``);
+      R: the three sparse (S, n) casadi DM of the rational basis; n, S: control points, samples;
+      n_le: rows of the limits (<= 0) before the S wall rows (>= 0).
+    """
+
+    solver: object
+    R: list
+    n: int
+    S: int
+    n_le: int
+
+
+#: The NLP's parameters, in order: scalars, then (S,) vectors (``RoundLimits`` and the start).
+PARAMETERS = ("T0", "q", "v_max", "kappa_max", "margin", "a_par", "a_perp", "sdf0", "grad0_x",
+              "grad0_y", "c0_x", "c0_y")
+
+
+def _constraints(R, P, tau, par: dict, combined: bool):
     """The limits of every sample as casadi rows: (g_le <= 0, walls >= 0), each of order 1.
 
-    R: three sparse (S, n) casadi DM; P: (Px, Py) SX (n,); tau = T / T0 (SX scalar);
-    c0: (S, 2) start curve; q: mean |c'|^2 of the start [m^2] (scales the rows).
+    R: three sparse (S, n) casadi DM; P: (Px, Py) SX (n,); tau = T / T0 (SX scalar); par: the
+    ``PARAMETERS`` as SX (q: mean |c'|^2 of the start [m^2], which scales the rows).
     """
     import casadi as ca
 
+    T0, q, k = par["T0"], par["q"], par["kappa_max"]
     (cx, cy), (d1x, d1y), (d2x, d2y) = ([ca.mtimes(Rd, Pk) for Pk in P] for Rd in R)
     sp2 = d1x * d1x + d1y * d1y                   # |c'|^2 = (T v)^2
     dot = (d1x * d2x + d1y * d2y) / T0 ** 2        # |c'| a_par T^2 / T0^2
     crs = (d1x * d2y - d1y * d2x) / T0 ** 2        # |c'| a_perp T^2 / T0^2
-    a_par, a_perp = ca.DM(lim.a_par), ca.DM(lim.a_perp)
     tau4 = tau ** 4 * sp2
-    if lim.combined:
-        accel = [((dot / a_par) ** 2 + (crs / a_perp) ** 2 - tau4) / q]
+    if combined:
+        accel = [((dot / par["a_par"]) ** 2 + (crs / par["a_perp"]) ** 2 - tau4) / q]
     else:
-        accel = [((dot / a_par) ** 2 - tau4) / q, ((crs / a_perp) ** 2 - tau4) / q]
+        accel = [((dot / par["a_par"]) ** 2 - tau4) / q, ((crs / par["a_perp"]) ** 2 - tau4) / q]
     # |kappa| = |c' x c''| / |c'|^3 <= kappa_max, squared and free of the division
-    steer = (crs * crs * T0 ** 4 - lim.kappa_max ** 2 * sp2 ** 3) / (lim.kappa_max ** 2 * q ** 3)
-    g_le = ca.vertcat(sp2 / (lim.v_max * T0) ** 2 - tau ** 2, *accel, steer)
-    walls = (ca.DM(lim.sdf0) + ca.DM(lim.grad0[:, 0]) * (cx - ca.DM(c0[:, 0]))
-             + ca.DM(lim.grad0[:, 1]) * (cy - ca.DM(c0[:, 1])) - lim.margin)
+    steer = (crs * crs * T0 ** 4 - k ** 2 * sp2 ** 3) / (k ** 2 * q ** 3)
+    g_le = ca.vertcat(sp2 / (par["v_max"] * T0) ** 2 - tau ** 2, *accel, steer)
+    walls = (par["sdf0"] + par["grad0_x"] * (cx - par["c0_x"]) + par["grad0_y"] * (cy - par["c0_y"])
+             - par["margin"])
     return g_le, walls
 
 
-def solve_round(R, P0: np.ndarray, T0: float, lim: RoundLimits, trust: float):
+def build_nlp(R, n: int, combined: bool) -> RoundNlp:
+    """The IPOPT solver of ``min T`` over n control points at the samples of R (the
+    ``rational_basis`` triplets); the limits, walls and start are parameters, so every round
+    reuses it (building the solver's derivatives costs about as much as a solve)."""
+    import casadi as ca
+
+    S = int(R[0][0].max()) + 1
+    Rm = [ca.DM.triplet(rows.tolist(), cols.tolist(), ca.DM(vals), S, n) for rows, cols, vals in R]
+    Px, Py, tau = ca.SX.sym("Px", n), ca.SX.sym("Py", n), ca.SX.sym("tau")
+    par = {name: ca.SX.sym(name, 1 if i < 5 else S) for i, name in enumerate(PARAMETERS)}
+    g_le, walls = _constraints(Rm, (Px, Py), tau, par, combined)
+    nlp = {"x": ca.vertcat(Px, Py, tau), "f": tau, "g": ca.vertcat(g_le, walls),
+           "p": ca.vertcat(*par.values())}
+    solver = ca.nlpsol("raceline_nlp", "ipopt", nlp, {
+        "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+        "ipopt.tol": IPOPT_TOL, "ipopt.max_iter": IPOPT_MAX_ITER})
+    return RoundNlp(solver, Rm, n, S, int(g_le.shape[0]))
+
+
+def solve_round(nlp: RoundNlp, P0: np.ndarray, T0: float, lim: RoundLimits, trust: float):
     """One IPOPT solve: ``min T`` over the control points within ``trust`` of P0 (n, 2).
 
     Args:
-      R: the rational basis triplets of ``rational_basis`` at the S samples; P0: start
-        control points [m]; T0: start lap time [s] (scales T); lim: RoundLimits; trust [m].
+      nlp: ``build_nlp``'s solver; P0: start control points [m]; T0: start lap time [s]
+        (scales T); lim: RoundLimits at the start curve; trust [m].
 
     Returns:
       (P (n, 2), T [s], {"status", "iterations", "lap_time_nlp"}).
     """
     import casadi as ca
 
-    n = P0.shape[0]
-    S = lim.sdf0.shape[0]
-    Rm = [ca.DM.triplet(rows.tolist(), cols.tolist(), ca.DM(vals), S, n) for rows, cols, vals in R]
-    Px, Py, tau = ca.SX.sym("Px", n), ca.SX.sym("Py", n), ca.SX.sym("tau")
-    r1 = np.stack([np.asarray(ca.mtimes(Rm[1], ca.DM(P0[:, k]))).ravel() for k in range(2)], 1)
-    c0 = np.stack([np.asarray(ca.mtimes(Rm[0], ca.DM(P0[:, k]))).ravel() for k in range(2)], 1)
+    n, S = nlp.n, nlp.S
+    c0, r1 = (np.stack([np.asarray(ca.mtimes(Rd, ca.DM(P0[:, k]))).ravel() for k in range(2)], 1)
+              for Rd in nlp.R[:2])
     q = float(np.mean(np.sum(r1 * r1, axis=1)))
-    g_le, walls = _constraints(Rm, (Px, Py), tau, T0, c0, q, lim)
-    n_le = g_le.shape[0]
-    nlp = {"x": ca.vertcat(Px, Py, tau), "f": tau, "g": ca.vertcat(g_le, walls)}
-    solver = ca.nlpsol("raceline_nlp", "ipopt", nlp, {
-        "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
-        "ipopt.tol": IPOPT_TOL, "ipopt.max_iter": IPOPT_MAX_ITER})
+    values = [T0, q, lim.v_max, lim.kappa_max, lim.margin, lim.a_par, lim.a_perp, lim.sdf0,
+              lim.grad0[:, 0], lim.grad0[:, 1], c0[:, 0], c0[:, 1]]
+    p = np.concatenate([np.broadcast_to(np.asarray(v, np.float64), (1 if i < 5 else S,))
+                        for i, v in enumerate(values)])
     x0 = np.concatenate([P0[:, 0], P0[:, 1], [1.0]])
-    box = np.concatenate([np.full(2 * n, trust), [0.0]])
-    sol = solver(x0=x0, lbx=np.concatenate([x0[:-1] - box[:-1], [0.5]]),
-                 ubx=np.concatenate([x0[:-1] + box[:-1], [2.0]]),
-                 lbg=np.concatenate([np.full(n_le, -np.inf), np.zeros(S)]),
-                 ubg=np.concatenate([np.zeros(n_le), np.full(S, np.inf)]))
-    stats = solver.stats()
+    box = np.full(2 * n, trust)
+    sol = nlp.solver(x0=x0, p=p, lbx=np.concatenate([x0[:-1] - box, [0.5]]),
+                     ubx=np.concatenate([x0[:-1] + box, [2.0]]),
+                     lbg=np.concatenate([np.full(nlp.n_le, -np.inf), np.zeros(S)]),
+                     ubg=np.concatenate([np.zeros(nlp.n_le), np.full(S, np.inf)]))
+    stats = nlp.solver.stats()
     x = np.asarray(sol["x"]).ravel()
     T = float(x[-1]) * T0
     return (np.stack([x[:n], x[n:2 * n]], axis=1), T,
@@ -306,6 +341,7 @@ def nlp_polish(problem, theta, cmap: ConstraintMap | None = None, *, factor: int
     P, W, t = (np.asarray(a, np.float64) for a in net)
     R = rational_basis(W, t, spec.degree, sample_parameters(t, per_span))
     rows0, cols0, vals0 = R[0]
+    nlp = build_nlp(R, spec.n_control, bool(problem.combined)) if rounds > 0 else None
     tail = np.asarray(theta_r)[2 * spec.n_control:]   # weights and knots stay fixed
     best_theta, log, T = theta_r, [], best.lap_time
     for k in range(max(int(rounds), 0)):
@@ -314,7 +350,7 @@ def nlp_polish(problem, theta, cmap: ConstraintMap | None = None, *, factor: int
             break
         c0 = np.zeros((rows0.max() + 1, 2))
         np.add.at(c0, rows0, vals0[:, None] * P[cols0])
-        P_new, _, info = solve_round(R, P, T, round_limits(problem, cmap, c0),
+        P_new, _, info = solve_round(nlp, P, T, round_limits(problem, cmap, c0),
                                      TRUST_REGION[min(k, len(TRUST_REGION) - 1)])
         candidate = np.concatenate([P_new.ravel(), tail])
         check = dense_check(problem, candidate, cmap)
