@@ -160,8 +160,10 @@ def test_loop_config_sets_the_limit_model():
     cfg = load(None, SMALL)
     assert cfg.vehicle.limits == "box" and cfg.adapt.limits == "ellipse"
     assert loop_config(cfg).vehicle.combined
-    keep = load(None, {"adapt": {"limits": "vehicle"}})
+    keep = load(None, {"adapt": {"limits": "vehicle"}, "optimizer": {"nlp_refine": 0}})
     assert loop_config(keep) is keep
+    # the IPOPT polish's refinement would change the loop's NURBS dimension: turned off
+    assert loop_config(load(None, {"adapt": {"limits": "vehicle"}})).optimizer.nlp_refine == 0
 
 
 def stadium_lap(K=480, half=4.0, R=2.5, v=4.0, a_straight=2.0, a_turn=0.01):
