@@ -88,6 +88,7 @@ def main() -> None:
     ap.add_argument("--maps", nargs="*", default=list(REFERENCE))
     ap.add_argument("--generations", type=int, default=300)
     ap.add_argument("--polish-steps", type=int, default=5000)
+    ap.add_argument("--nlp-refine", type=int, default=4, help="optimizer.nlp_refine (0: no IPOPT polish)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "static_maps"))
     ap.add_argument("--generated", nargs="*", default=[], choices=list(SHAPES))
     ap.add_argument("--length", type=float, default=350.0, help="length of generated tracks [m]")
@@ -103,6 +104,7 @@ def main() -> None:
         config = load(None, {"vehicle": {"v_max": 10.0, "a_par": 5.0, "a_perp": 7.0, "margin": 0.3},
                              "optimizer": {"generations": args.generations,
                                            "polish_steps": args.polish_steps,
+                                           "nlp_refine": args.nlp_refine,
                                            "n_control": n_control, "n_samples": n_samples}})
         t0 = time.perf_counter()
         problem = RacelineProblem.create(config, track)

@@ -72,7 +72,9 @@ class OptimizerConfig:
       nlp_refine: the IPOPT polish after the optax one (``jaxrace.optimize_nlp``) splits every
         span into this many (more control points, the same curve), capped at one control
         point per ``optimize_nlp.MIN_SPACING`` m of lap; 1: the same control points; 0: no
-        IPOPT polish. The closed loop (``problem.loop_config``) runs it only at 1 or 0.
+        IPOPT polish (the default: it adds 5-20 s to a run; 4 brings the shared maps within
+        1 % of the minimum-time OCP). The closed loop (``problem.loop_config``) runs it only at
+        1 or 0.
       nlp_rounds: IPOPT rounds (walls and map re-linearised at the new curve each round).
       nlp_per_span: samples per span of the refined curve in the IPOPT polish.
     """
@@ -94,7 +96,7 @@ class OptimizerConfig:
     polish_steps: int = 5000
     dtype: str = "float32"
     init: str = "mincurv"
-    nlp_refine: int = 4
+    nlp_refine: int = 0
     nlp_rounds: int = 2
     nlp_per_span: int = 8
 

@@ -82,7 +82,8 @@ def annulus():
     xy = 6.0 * np.stack([np.cos(phi), np.sin(phi)], 1)
     track = Track.from_arrays(xy, np.full(400, 0.7), np.full(400, 0.7), name="annulus")
     config = load(None, {"vehicle": {"v_max": 20.0, "a_par": 5.0, "a_perp": 7.0, "margin": 0.3},
-                         "optimizer": {"n_control": 12, "n_samples": 400, "dtype": "float64"}})
+                         "optimizer": {"n_control": 12, "n_samples": 400, "dtype": "float64",
+                                       "nlp_refine": 4}})
     problem = RacelineProblem.create(config, track)
     theta = nurbs.fit_to_centerline(xy, problem.spec)
     return track, problem, np.asarray(theta)
