@@ -17,6 +17,16 @@ SHARED_TRACKS = Path(os.environ.get("JAXRACE_SHARED_TRACKS", REPO.parent / "shar
 SHARED_MAPS = ["f1_aut", "wall1", "Operngasse_9", "levine", "JFR_racingv5"]
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop JAX's compiled programs after every test module. Each XLA:CPU executable holds about
+    three memory mappings; one pytest process of ~600 tests compiles tens of thousands (every
+    eager op is one), and near Linux's vm.max_map_count (65530) XLA's compiler crashed (a
+    segfault, then an abort, in test_sweep late in the run)."""
+    yield
+    jax.clear_caches()
+
+
 @pytest.fixture(scope="session")
 def shared_tracks() -> Path:
     """Folder with the five real F1TENTH maps (../shared/tracks), never copied into the repo."""
