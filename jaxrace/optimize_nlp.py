@@ -41,7 +41,6 @@ import numpy as np
 
 from jaxrace import nurbs
 from jaxrace.constraint_map import ConstraintMap
-from jaxrace.grid import bilinear
 from jaxrace.nurbs_basis import NurbsSpec, find_span, local_basis, logits_from_spacings
 from jaxrace.nurbs_fit import basis_matrix
 
