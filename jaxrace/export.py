@@ -44,11 +44,13 @@ def resample_raceline(theta, spec: nurbs.NurbsSpec, T: float, step: float = 0.05
     m = max(int(round(dense["length"] / step)), 8)
     s = np.arange(m) * dense["length"] / m
     u = np.interp(s, s_dense, u_dense)
-    cs = nurbs.evaluate_at(jnp.asarray(theta), spec, jnp.asarray(u))
+    cs = nurbs.evaluate_at_jit(jnp.asarray(theta), spec, jnp.asarray(u), "auto")
     c, d1, d2 = (np.asarray(a, dtype=np.float64) for a in cs)
-    v1, ap1, _ = (np.asarray(a) for a in timing.unit_profiles(jnp.asarray(d1), jnp.asarray(d2)))
+    # timing.unit_profiles in numpy: |c'| floored, a_par1 = c'.c'' / |c'|
+    v1 = np.sqrt(np.maximum(np.sum(d1 * d1, axis=1), timing.SPEED_FLOOR ** 2))
+    ap1 = np.sum(d1 * d2, axis=1) / v1
     return RacelineSamples(s=s, x=c[:, 0], y=c[:, 1], psi=np.arctan2(d1[:, 1], d1[:, 0]),
-                           kappa=np.asarray(nurbs.curvature(d1, d2)), vx=v1 / T, ax=ap1 / T ** 2)
+                           kappa=nurbs.curvature_np(d1, d2), vx=v1 / T, ax=ap1 / T ** 2)
 
 
 def lap_time_of_samples(s, vx, length: float) -> float:

@@ -73,6 +73,28 @@ def bilinear(values, origin, resolution, xy):
             + fx * ((1 - fy) * v10 + fy * v11))
 
 
+def bilinear_np(values, origin, resolution, xy, gradient: bool = False):
+    """``bilinear`` in NumPy (float64), for host code: (...,) values at xy (..., 2) [m], and
+    with ``gradient`` also their gradient (..., 2) [per m] (of the bilinear patch the point
+    lies in; clamped the same way at the border)."""
+    values = np.asarray(values, np.float64)
+    nx, ny = values.shape
+    g = (np.asarray(xy, np.float64) - np.asarray(origin, np.float64)) / float(resolution)
+    gx, gy = np.clip(g[..., 0], 0.0, nx - 1.0), np.clip(g[..., 1], 0.0, ny - 1.0)
+    ix = np.clip(np.floor(np.nan_to_num(gx)).astype(int), 0, max(nx - 2, 0))
+    iy = np.clip(np.floor(np.nan_to_num(gy)).astype(int), 0, max(ny - 2, 0))
+    fx, fy = gx - ix, gy - iy
+    dx, dy = (1 if nx > 1 else 0), (1 if ny > 1 else 0)
+    v00, v01 = values[ix, iy], values[ix, iy + dy]
+    v10, v11 = values[ix + dx, iy], values[ix + dx, iy + dy]
+    value = (1 - fx) * ((1 - fy) * v00 + fy * v01) + fx * ((1 - fy) * v10 + fy * v11)
+    if not gradient:
+        return value
+    grad = np.stack([((v10 - v00) * (1 - fy) + (v11 - v01) * fy) / resolution,
+                     ((v01 - v00) * (1 - fx) + (v11 - v10) * fx) / resolution], axis=-1)
+    return value, grad
+
+
 def window_nodes(points, origin, resolution, shape, radius, halfwidth: int):
     """The nodes near each point: the (2 halfwidth + 1)^2 window around its nearest node.
 

@@ -243,16 +243,30 @@ def curvature(d1, d2, eps: float = 1e-12):
     return cross / speed ** 3
 
 
+#: ``evaluate`` and ``evaluate_at`` as one compiled program each (spec, n_samples and method
+#: static), for host code such as the exports and the figures: called eagerly, every
+#: operation compiles on its own (and is traced again even when the persistent cache has it).
+evaluate_jit = jax.jit(evaluate, static_argnums=(1, 2))
+evaluate_at_jit = jax.jit(evaluate_at, static_argnums=(1, 3))
+
+
+def curvature_np(d1, d2, eps: float = 1e-12) -> np.ndarray:
+    """``curvature`` in numpy (float64), for host code."""
+    d1, d2 = np.asarray(d1, np.float64), np.asarray(d2, np.float64)
+    cross = d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]
+    return cross / np.maximum(np.linalg.norm(d1, axis=-1), eps) ** 3
+
+
 def curve_from_theta(theta, spec: NurbsSpec, n_samples: int = 2000) -> dict:
     """Dense samples for plotting/export (numpy): u, xy, d1, d2, curvature, arc length s.
 
     Returns a dict of numpy arrays: u (S,), xy (S, 2), d1 (S, 2), d2 (S, 2),
     kappa (S,) [1/m], s (S,) arc length from u = 0 [m] (trapezoid on |c'|), length [m].
     """
-    cs = evaluate(jnp.asarray(theta), check_spec(spec), n_samples)
+    cs = evaluate_jit(jnp.asarray(theta), check_spec(spec), int(n_samples))
     c, d1, d2 = (np.asarray(a) for a in cs)
     speed = np.linalg.norm(d1, axis=1)
     ds = 0.5 * (speed + np.roll(speed, -1)) / n_samples
     s = np.concatenate([[0.0], np.cumsum(ds[:-1])])
     return dict(u=np.arange(n_samples) / n_samples, xy=c, d1=d1, d2=d2,
-                kappa=np.asarray(curvature(d1, d2)), s=s, length=float(ds.sum()))
+                kappa=curvature_np(d1, d2), s=s, length=float(ds.sum()))

@@ -122,6 +122,11 @@ def control_net(theta, spec: NurbsSpec) -> ControlNet:
     return ControlNet(P, W, t)
 
 
+#: ``control_net`` as one compiled program (spec static), for host code: called eagerly,
+#: each of its operations would compile (and re-trace from the persistent cache) on its own.
+control_net_jit = jax.jit(control_net, static_argnums=1)
+
+
 def knot_vector(t, degree: int):
     """Full periodic knot vector U (n + 2p + 1,) from breakpoints t (n + 1,): U[k + p] = tau_k."""
     p = degree

@@ -17,7 +17,8 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrace.nurbs_basis import NurbsSpec, check_spec, control_net, logits_from_spacings
+from jaxrace.nurbs_basis import (NurbsSpec, check_spec, control_net_jit,
+                                  logits_from_spacings)
 
 
 class CurveFormatError(ValueError):
@@ -26,7 +27,7 @@ class CurveFormatError(ValueError):
 
 def to_arrays(theta, spec: NurbsSpec) -> dict:
     """theta -> the JSON layout as numpy float64: P (n+p, 2), W (n+p,), U (n+2p+1,), p."""
-    net = control_net(jnp.asarray(theta), check_spec(spec))
+    net = control_net_jit(jnp.asarray(theta), check_spec(spec))
     p = spec.degree
     P = np.asarray(net.P, dtype=np.float64)
     W = np.asarray(net.W, dtype=np.float64)

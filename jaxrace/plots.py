@@ -1,5 +1,8 @@
-"""Matplotlib figures of tracks and laps (I/O at the edge: nothing here is jitted)."""
+"""Matplotlib figures of tracks and laps (I/O at the edge: the one jitted program here only
+gathers the arrays a figure draws)."""
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 
@@ -141,6 +144,24 @@ def plot_profiles(s, v, a_par, a_perp, v_max, a_par_max, a_perp_max, axes=None, 
     return axes
 
 
+@functools.lru_cache(maxsize=None)
+def _figure_arrays():
+    """The samples, limits and profiles ``save_raceline_figures`` draws, as one compiled
+    program (theta, spec, S, cmap, v_max, T, combined) (spec, S, combined static)."""
+    import jax
+
+    from jaxrace import nurbs, timing
+    from jaxrace.constraint_map import limits_at
+
+    def arrays(theta, spec, n_samples, cmap, v_max, T, combined):
+        cs = nurbs.evaluate(theta, spec, n_samples)
+        a_par_max, a_perp_max = limits_at(cmap, cs.c)
+        prof = timing.profiles(cs.d1, cs.d2, a_par_max, a_perp_max, v_max, T=T, combined=combined)
+        return cs, a_par_max, a_perp_max, prof
+
+    return jax.jit(arrays, static_argnums=(1, 2, 6))
+
+
 def save_raceline_figures(result, track, out_dir) -> list:
     """``raceline.png`` (walls, raceline coloured by speed) and ``profiles.png`` for an
     ``optimize.RacelineResult``; returns the written paths."""
@@ -148,17 +169,13 @@ def save_raceline_figures(result, track, out_dir) -> list:
 
     import jax.numpy as jnp
 
-    from jaxrace import nurbs, timing
-    from jaxrace.constraint_map import limits_at
-
     plt = _pyplot()
     out = Path(out_dir)
     S = 4000
-    cs = nurbs.evaluate(jnp.asarray(result.theta), result.spec, S)
-    a_par_max, a_perp_max = limits_at(result.constraint_map, cs.c)
     v = result.config.vehicle
-    prof = timing.profiles(cs.d1, cs.d2, a_par_max, a_perp_max, v.v_max, T=result.lap_time,
-                           combined=v.combined)
+    cs, a_par_max, a_perp_max, prof = _figure_arrays()(
+        jnp.asarray(result.theta), result.spec, S, result.constraint_map, v.v_max,
+        result.lap_time, bool(v.combined))
     c = np.asarray(cs.c)
     speed = np.linalg.norm(np.asarray(cs.d1), axis=1)
     s = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) / S)])

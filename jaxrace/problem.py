@@ -30,7 +30,7 @@ from jaxrace import nurbs
 from jaxrace.config import Config
 from jaxrace.constraint_map import ConstraintMap, limits_at
 from jaxrace.feedback import FeedbackParams
-from jaxrace.grid import Grid, bilinear
+from jaxrace.grid import Grid, bilinear_np
 from jaxrace.mpc import MPCConfig, MPCWeights
 from jaxrace.objective import ObjectiveParams, make_objective, objective_terms
 from jaxrace.plant import PlantParams
@@ -245,8 +245,7 @@ def corridor_geometry(track, cmap: ConstraintMap) -> CorridorGeometry:
     nodes = np.stack(np.meshgrid(*cmap.node_xy(), indexing="ij"), axis=-1)
     _, idx = cKDTree(np.asarray(track.xy)).query(nodes.reshape(-1, 2))
     node_s = np.asarray(track.s)[idx].reshape(nodes.shape[:2])
-    sdf = np.asarray(bilinear(np.asarray(track.sdf), np.asarray(track.sdf_origin),
-                              float(track.sdf_resolution), nodes))
+    sdf = bilinear_np(track.sdf, track.sdf_origin, float(track.sdf_resolution), nodes)
     return CorridorGeometry(node_s, sdf > -1.5 * float(cmap.resolution), np.asarray(track.xy),
                             np.asarray(track.s), np.asarray(float(track.length)))
 
@@ -433,8 +432,7 @@ def first_curve(problem: RacelineProblem, path, cmap: ConstraintMap | None = Non
     closed, _ = sp.resample_closed(np.asarray(path, dtype=float), 0.1)
     scale = 1.0
     if cmap is not None:
-        scale = np.asarray(bilinear(np.asarray(cmap.M), np.asarray(cmap.origin),
-                                    float(cmap.resolution), closed.xy))
+        scale = bilinear_np(cmap.M, cmap.origin, float(cmap.resolution), closed.xy)
     prof = sp.speed_profile(closed.ds, closed.kappa, speed_limits(problem.config), scale)
     u = prof.t / prof.lap_time
     B = nurbs.basis_matrix(problem.spec, u)

@@ -101,3 +101,22 @@ def test_bilinear_degenerate_grids_and_nan_points_stay_in_bounds():
     expect = np.zeros_like(grid)
     expect[0, 1] = expect[0, 2] = expect[1, 1] = expect[1, 2] = 0.25
     np.testing.assert_allclose(np.asarray(g), expect)
+
+
+def test_bilinear_np_matches_scipy_and_the_jax_lookup_inside_and_outside_the_grid():
+    """The host-side lookup (``grid.bilinear_np``) against scipy's order-1 map_coordinates with
+    clamping (mode "nearest"), and against the jitted ``grid.bilinear``, on points inside
+    and outside the grid; a one-row grid too."""
+    from scipy.ndimage import map_coordinates
+
+    from jaxrace.grid import bilinear, bilinear_np
+    rng = np.random.default_rng(7)
+    origin, res = np.array([-1.0, 2.0]), 0.25
+    for shape in ((12, 9), (1, 6)):
+        values = rng.standard_normal(shape)
+        xy = origin + rng.uniform(-1.0, 4.0, (200, 2))
+        g = (xy - origin) / res
+        ref = map_coordinates(values, [g[:, 0], g[:, 1]], order=1, mode="nearest")
+        np.testing.assert_allclose(bilinear_np(values, origin, res, xy), ref, atol=1e-12)
+        np.testing.assert_allclose(bilinear_np(values, origin, res, xy),
+                                   np.asarray(bilinear(values, origin, res, xy)), atol=1e-12)

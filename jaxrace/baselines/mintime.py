@@ -34,11 +34,11 @@ import time
 
 import casadi as ca
 import numpy as np
-from scipy.ndimage import gaussian_filter1d, map_coordinates
+from scipy.ndimage import gaussian_filter1d
 
 from jaxrace.baselines.speed_profile import (BaselineResult, Limits, _check_friction, closed_path,
                                              resample_closed, speed_profile)
-from jaxrace.grid import Grid, node_coordinates
+from jaxrace.grid import Grid, bilinear_np, node_coordinates
 
 
 def _scale_at_nodes(scale, track, s_nodes, length):
@@ -92,11 +92,8 @@ SMOOTHING_WIDTHS = (0.2, 0.4, 0.6, 0.8, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0)
 
 
 def _sdf_values(track, pts) -> np.ndarray:
-    """The track's signed distance [m] at points (..., 2): bilinear, clamped at the border
-    (the node convention of ``jaxrace.grid.bilinear``), in NumPy."""
-    g = (np.asarray(pts, dtype=float) - np.asarray(track.sdf_origin)) / float(track.sdf_resolution)
-    return map_coordinates(np.asarray(track.sdf, dtype=float), [g[..., 0], g[..., 1]], order=1,
-                           mode="nearest")
+    """The track's signed distance [m] at points (..., 2) (``jaxrace.grid.bilinear_np``)."""
+    return bilinear_np(track.sdf, track.sdf_origin, float(track.sdf_resolution), pts)
 
 
 def _free_reach(track, path, lo, hi, margin: float, dn: float = 0.02) -> np.ndarray:
