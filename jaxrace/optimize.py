@@ -65,6 +65,8 @@ class DenseCheck(NamedTuple):
         with its arc length ``s_m``.
       worst: where the clearance and the curvature are worst: {"clearance_s_m",
         "curvature_s_m"} [m along the raceline].
+      terms: the objective's terms at the optimiser's samples: {"T", "phi_dist", "phi_curv",
+        "cost"} (``problem.terms``, computed in the check's program).
     """
 
     n_samples: int
@@ -80,6 +82,7 @@ class DenseCheck(NamedTuple):
     limits: dict
     nominal_ratios: dict
     worst: dict
+    terms: dict | None = None
 
 
 #: The dense check samples at least every DENSE_SPACING metres (and ``dense_factor`` times the
@@ -152,9 +155,13 @@ def initial_theta(problem: RacelineProblem, cmap: ConstraintMap | None = None,
 # ----------------------------------------------------------------------------- dense check
 
 def _dense_arrays(theta, spec: nurbs.NurbsSpec, n_opt: int, n_dense: int, combined: bool,
-                  v_max, cmap: ConstraintMap, sdf_values, sdf_origin, sdf_resolution) -> dict:
+                  v_max, cmap: ConstraintMap, sdf_values, sdf_origin, sdf_resolution,
+                  objective_sdf, params: ObjectiveParams) -> dict:
     """The array work of ``dense_check`` (one compiled program per layout, not one per op):
-    lap times at the optimiser's and the dense samples, and the dense profiles at the latter."""
+    the objective's terms and lap time at the optimiser's samples, the lap time at the dense
+    samples and the dense profiles there."""
+    opt = objective_terms(theta, spec, n_opt, objective_sdf.values, objective_sdf.origin,
+                          objective_sdf.resolution, cmap, params, combined=combined)
     coarse = nurbs.evaluate(theta, spec, n_opt)
     a_par, a_perp = map_limits(cmap, coarse.c)
     T_opt = timing.lap_time(coarse.d1, coarse.d2, a_par, a_perp, v_max, combined)
@@ -164,6 +171,7 @@ def _dense_arrays(theta, spec: nurbs.NurbsSpec, n_opt: int, n_dense: int, combin
     prof = timing.profiles(dense.d1, dense.d2, a_par, a_perp, v_max, T=T_opt, combined=combined)
     at_T = timing.profiles(dense.d1, dense.d2, a_par, a_perp, v_max, T=T_dense, combined=combined)
     return {"T_opt": T_opt, "T_dense": T_dense, "max_ratio_at_opt": jnp.max(prof.ratios),
+            "terms": opt._asdict(),
             "c": dense.c, "speed1": jnp.linalg.norm(dense.d1, axis=1),
             "sdf": bilinear(sdf_values, sdf_origin, sdf_resolution, dense.c),
             "kappa": jnp.abs(nurbs.curvature(dense.d1, dense.d2)), "m": scale_at(cmap, dense.c),
@@ -181,11 +189,13 @@ def dense_check(problem: RacelineProblem, theta, cmap: ConstraintMap | None = No
     dt = wide_dtype()
     track = problem.track
     n_dense = dense_samples(problem)
+    cast = lambda tree: jax.tree_util.tree_map(lambda a: jnp.asarray(a, dt), tree)  # noqa: E731
     arr = _dense_arrays_jit(jnp.asarray(theta, dt), spec, config.optimizer.n_samples, n_dense,
-                            bool(v.combined), jnp.asarray(v.v_max, dt),
-                            jax.tree_util.tree_map(lambda a: jnp.asarray(a, dt), cmap),
+                            bool(v.combined), jnp.asarray(v.v_max, dt), cast(cmap),
                             jnp.asarray(track.sdf, dt), jnp.asarray(track.sdf_origin, dt),
-                            jnp.asarray(track.sdf_resolution, dt))
+                            jnp.asarray(track.sdf_resolution, dt), cast(problem.sdf),
+                            cast(problem.params))
+    objective = {k: float(a) for k, a in arr.pop("terms").items()}
     arr = {k: np.asarray(a) for k, a in arr.items()}
     T_opt, T_dense = float(arr["T_opt"]), float(arr["T_dense"])
     speed1 = arr["speed1"]
@@ -211,7 +221,8 @@ def dense_check(problem: RacelineProblem, theta, cmap: ConstraintMap | None = No
               "map_min": float(arr["m"].min()), "map_max": float(arr["m"].max())}
     return DenseCheck(n_dense, T_dense, T_opt, float(arr["max_ratio_at_opt"]), min_clear, v.margin,
                       max_kappa, v.kappa_max, not violations, violations, limits, nominal,
-                      {"clearance_s_m": float(s_of[i_clear]), "curvature_s_m": float(s_of[i_kappa])})
+                      {"clearance_s_m": float(s_of[i_clear]), "curvature_s_m": float(s_of[i_kappa])},
+                      objective)
 
 
 # ----------------------------------------------------------------------------- CMA-ES
@@ -260,8 +271,8 @@ def optimize(problem: RacelineProblem, cmap: ConstraintMap | None = None, *, the
         nlp = nlp_polish(problem, theta, cmap, factor=nlp_factor(problem), per_span=o.nlp_per_span,
                          rounds=o.nlp_rounds)
         theta, problem = nlp.theta, dataclasses.replace(problem, spec=nlp.spec)
-    t = terms(problem, theta, cmap)
     check = dense_check(problem, theta, cmap) if nlp is None else nlp.check
+    t = check.terms
     if not check.feasible:
         warnings.warn(f"raceline of {problem.track.name} violates the dense check: "
                       + "; ".join(check.violations))

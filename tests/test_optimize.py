@@ -1,4 +1,5 @@
 """`optimize` end to end on a demo track, against the CasADi minimum-time OCP."""
+import dataclasses
 import json
 
 import numpy as np
@@ -7,7 +8,7 @@ import pytest
 from jaxrace import export, io, optimize
 from jaxrace.baselines.mintime import mintime
 from jaxrace.config import load
-from jaxrace.problem import RacelineProblem, suggest_resolution
+from jaxrace.problem import RacelineProblem, suggest_resolution, terms
 from jaxrace.track import Track
 
 
@@ -57,15 +58,31 @@ def test_exports_agree_with_summary(oval_run):
 def test_dense_check_reports_a_violation(oval_run):
     """A raceline pushed 0.5 m outward is reported infeasible, with the clearance named."""
     track, problem, result, _, _ = oval_run
-    config = problem.config
+    problem = dataclasses.replace(problem, spec=result.spec)   # the IPOPT polish refined it
     theta = np.array(result.theta)
-    n = config.optimizer.n_control
+    n = result.spec.n_control
     P = theta[:2 * n].reshape(n, 2)
     centre = P.mean(axis=0)
     theta[:2 * n] = (centre + 1.3 * (P - centre)).reshape(-1)
     check = optimize.dense_check(problem, theta, result.constraint_map)
     assert not check.feasible
     assert "clearance" in check.violations[0]
+    # the objective's terms the check computes in its program are those of problem.terms
+    ref = terms(problem, theta, result.constraint_map)
+    assert check.terms.keys() == ref.keys()
+    for k in ref:
+        assert check.terms[k] == pytest.approx(ref[k], rel=1e-9), k
+    assert check.terms["phi_dist"] > 0   # the pushed line breaks the margin at the samples too
+
+
+def test_the_result_holds_the_ipopt_polish_and_its_terms(oval_run):
+    """By default the last stage is the IPOPT polish on a refined curve: the result's spec is
+    the refined one, its lap time the polish's dense check, its cost that curve's terms."""
+    track, problem, result, _, _ = oval_run
+    assert result.nlp is not None and result.spec.n_control > problem.spec.n_control
+    assert result.lap_time == result.nlp.lap_time <= result.nlp.start_lap_time
+    ref = terms(dataclasses.replace(problem, spec=result.spec), result.theta, result.constraint_map)
+    assert result.cost == pytest.approx(ref["cost"], rel=1e-9)
 
 
 def test_suggest_resolution_counts_length_and_turning():
