@@ -26,37 +26,43 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("JAXRACE_SHARED_TRACKS", ROOT.parent / "shared" / "tracks"))
 RESULTS = ROOT / "benchmarks" / "results"
 MAPS = ("f1_aut", "wall1", "Operngasse_9", "levine", "JFR_racingv5")
-#: name: (CMA-ES generations, optax polish steps, ``optimizer.nlp_refine``: 0 = no IPOPT
-#: polish). generations >= 1 (the config's minimum): one generation of CMA-ES is "no CMA-ES"
-#: (it keeps the first curve unless a sample beats it).
+#: name: (CMA-ES generations, optax polish steps, ``optimizer.nlp_refine`` (0: no IPOPT
+#: polish), ``optimizer.nlp_rounds``). generations >= 1 (the config's minimum): one generation of
+#: CMA-ES is "no CMA-ES" (it keeps the first curve unless a sample beats it).
 VARIANTS = {
-    "default": (300, 5000, 4),
-    "no_ipopt": (300, 5000, 0),
-    "polish_ipopt": (1, 5000, 4),
-    "cma_ipopt": (300, 0, 4),
-    "ipopt_only": (1, 0, 4),
-    "cma_only": (300, 0, 0),
-    "cma_only_1000": (1000, 0, 0),
-    "polish_only": (1, 5000, 0),
-    "polish_only_15000": (1, 15000, 0),
-    "cma_100_polish": (100, 5000, 0),
-    "cma_300_polish_15000": (300, 15000, 0),
+    "default": (300, 5000, 4, 1),
+    "default_2rounds": (300, 5000, 4, 2),
+    "no_ipopt": (300, 5000, 0, 0),
+    "polish_ipopt": (1, 5000, 4, 2),
+    "polish_1500_ipopt": (300, 1500, 4, 2),
+    "cma_ipopt": (300, 0, 4, 2),
+    "cma_ipopt_1round": (300, 0, 4, 1),
+    "cma_100_ipopt": (100, 0, 4, 2),
+    "ipopt_only": (1, 0, 4, 2),
+    "cma_only": (300, 0, 0, 0),
+    "cma_only_1000": (1000, 0, 0, 0),
+    "polish_only": (1, 5000, 0, 0),
+    "polish_only_15000": (1, 15000, 0, 0),
+    "cma_100_polish": (100, 5000, 0, 0),
+    "cma_300_polish_15000": (300, 15000, 0, 0),
 }
 
 
-def config_for(track: Track, generations: int, polish_steps: int, nlp_refine: int):
+def config_for(track: Track, generations: int, polish_steps: int, nlp_refine: int,
+               nlp_rounds: int):
     """The static_maps.py configuration with the given stage budgets."""
     n_control, n_samples = suggest_resolution(track)
     return load(None, {"vehicle": {"v_max": 10.0, "a_par": 5.0, "a_perp": 7.0, "margin": 0.3},
                        "optimizer": {"generations": generations, "polish_steps": polish_steps,
                                      "n_control": n_control, "n_samples": n_samples,
-                                     "nlp_refine": nlp_refine}})
+                                     "nlp_refine": nlp_refine, "nlp_rounds": nlp_rounds}})
 
 
-def run_variant(track: Track, generations: int, polish_steps: int, nlp_refine: int) -> dict:
+def run_variant(track: Track, generations: int, polish_steps: int, nlp_refine: int,
+                nlp_rounds: int) -> dict:
     """One static optimisation: lap time, feasibility, wall time [s]."""
     t0 = time.perf_counter()
-    config = config_for(track, generations, polish_steps, nlp_refine)
+    config = config_for(track, generations, polish_steps, nlp_refine, nlp_rounds)
     result = optimize.optimize(RacelineProblem.create(config, track))
     wall = time.perf_counter() - t0
     return dict(lap_time_s=float(result.lap_time), feasible=bool(result.check.feasible),
@@ -95,11 +101,12 @@ def main() -> None:
     for name in args.maps:
         track = Track.from_map(SHARED / f"{name}.yaml")
         t0 = time.perf_counter()
-        run_variant(track, 2, 20, 4)    # warm-up: compiles every program the variants use
+        run_variant(track, 2, 20, 4, 1)    # warm-up: compiles every program the variants use
         print(f"{name}: warm-up {time.perf_counter() - t0:.1f} s", flush=True)
         for v in args.variants:
             row = dict(map=name, variant=v, generations=VARIANTS[v][0], polish_steps=VARIANTS[v][1],
-                       nlp_refine=VARIANTS[v][2], **run_variant(track, *VARIANTS[v]))
+                       nlp_refine=VARIANTS[v][2], nlp_rounds=VARIANTS[v][3],
+                       **run_variant(track, *VARIANTS[v]))
             if ocp.get(name):
                 row["ocp_lap_time_s"] = ocp[name]
                 row["gap_to_ocp_pct"] = 100.0 * (row["lap_time_s"] / ocp[name] - 1.0)

@@ -72,10 +72,11 @@ class OptimizerConfig:
       nlp_refine: the IPOPT polish after the optax one (``jaxrace.optimize_nlp``) splits every
         span into this many (more control points, the same curve), capped at one control
         point per ``optimize_nlp.MIN_SPACING`` m of lap; 1: the same control points; 0: no
-        IPOPT polish (the default: it adds 5-20 s to a run; 4 brings the shared maps within
-        1 % of the minimum-time OCP). The closed loop (``problem.loop_config``) runs it only at
-        1 or 0.
-      nlp_rounds: IPOPT rounds (walls and map re-linearised at the new curve each round).
+        IPOPT polish. 4 (the default) brings the shared maps within 1 % of the minimum-time
+        OCP (+0.3 to +0.9 %, against +1.2 to +2.8 % without) for 2-10 s more per run. The
+        closed loop (``problem.loop_config``) runs it only at 1 or 0.
+      nlp_rounds: IPOPT rounds (walls and map re-linearised at the new curve each round);
+        a second round gained at most 0.004 s on the shared maps (``stage_ablation.py``).
       nlp_per_span: samples per span of the refined curve in the IPOPT polish.
     """
 
@@ -96,8 +97,8 @@ class OptimizerConfig:
     polish_steps: int = 5000
     dtype: str = "float32"
     init: str = "mincurv"
-    nlp_refine: int = 0
-    nlp_rounds: int = 2
+    nlp_refine: int = 4
+    nlp_rounds: int = 1
     nlp_per_span: int = 8
 
 

@@ -39,9 +39,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrace import nurbs
-from jaxrace.constraint_map import ConstraintMap
-from jaxrace.nurbs_basis import NurbsSpec, find_span, local_basis, logits_from_spacings
+from jaxrace.constraint_map import ConstraintMap, limits_at
+from jaxrace.grid import bilinear_np
+from jaxrace.nurbs_basis import (NurbsSpec, control_net_jit, find_span, local_basis,
+                                  logits_from_spacings)
 from jaxrace.nurbs_fit import basis_matrix
 
 #: The refinement stops at one control point per this many metres of lap [m]: a finer
@@ -57,8 +58,15 @@ TRUST_REGION = (0.3, 0.1)
 #: Operngasse_9, in 4.6 s instead of 7.2 s).
 IPOPT_TOL = 1e-6
 IPOPT_MAX_ITER = 500
+#: IPOPT's first barrier parameter (its default 0.1): the start is feasible and close to the
+#: optimum, while a barrier of 0.1 on thousands of rows outweighs the objective (T / T0 ~ 1),
+#: so IPOPT first drove T to its bound and spent ~90 of 130 iterations coming back (kidney).
+IPOPT_MU_INIT = 1e-5
 #: IPOPT return statuses after which the next round may start from the round's curve.
 SOLVED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+#: ``limits_at`` as one compiled program (eager, each operation would compile on its own).
+_limits_at_jit = jax.jit(limits_at)
 
 
 class NlpPolishResult(NamedTuple):
@@ -103,7 +111,7 @@ def refine(theta, spec: NurbsSpec, factor: int) -> tuple[np.ndarray, NurbsSpec]:
     theta = np.asarray(theta, np.float64)
     if factor == 1:
         return theta, spec
-    net = nurbs.control_net(jnp.asarray(theta), spec)
+    net = control_net_jit(jnp.asarray(theta), spec)
     P, W, t = (np.asarray(a, np.float64) for a in net)
     n_new = spec.n_control * factor
     frac = np.arange(factor) / factor
@@ -244,7 +252,7 @@ def build_nlp(R, n: int, combined: bool) -> RoundNlp:
            "p": ca.vertcat(*par.values())}
     solver = ca.nlpsol("raceline_nlp", "ipopt", nlp, {
         "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
-        "ipopt.tol": IPOPT_TOL, "ipopt.max_iter": IPOPT_MAX_ITER})
+        "ipopt.tol": IPOPT_TOL, "ipopt.max_iter": IPOPT_MAX_ITER, "ipopt.mu_init": IPOPT_MU_INIT})
     return RoundNlp(solver, Rm, n, S, int(g_le.shape[0]))
 
 
@@ -284,30 +292,16 @@ def solve_round(nlp: RoundNlp, P0: np.ndarray, T0: float, lim: RoundLimits, trus
 
 def sdf_and_gradient(values, origin, resolution: float, xy):
     """Bilinear signed distance (S,) [m] and its gradient (S, 2) at xy (S, 2), in float64
-    (the same interpolation as ``jaxrace.grid.bilinear``, clamped at the border)."""
-    values = np.asarray(values, np.float64)
-    nx, ny = values.shape
-    g = (np.asarray(xy, np.float64) - np.asarray(origin, np.float64)) / resolution
-    gx, gy = np.clip(g[:, 0], 0.0, nx - 1.0), np.clip(g[:, 1], 0.0, ny - 1.0)
-    ix = np.clip(np.floor(gx).astype(int), 0, nx - 2)
-    iy = np.clip(np.floor(gy).astype(int), 0, ny - 2)
-    fx, fy = gx - ix, gy - iy
-    v00, v10 = values[ix, iy], values[ix + 1, iy]
-    v01, v11 = values[ix, iy + 1], values[ix + 1, iy + 1]
-    value = (v00 * (1 - fx) + v10 * fx) * (1 - fy) + (v01 * (1 - fx) + v11 * fx) * fy
-    grad = np.stack([((v10 - v00) * (1 - fy) + (v11 - v01) * fy) / resolution,
-                     ((v01 - v00) * (1 - fx) + (v11 - v10) * fx) / resolution], axis=1)
-    return value, grad
+    (``jaxrace.grid.bilinear_np``: the objective's interpolation, clamped at the border)."""
+    return bilinear_np(values, origin, resolution, xy, gradient=True)
 
 
 def round_limits(problem, cmap: ConstraintMap, c0: np.ndarray) -> RoundLimits:
     """The limits a round holds fixed at the start curve c0 (S, 2): the map's accelerations
     there, the walls linearised there, the planning margin and curvature (with buffers)."""
-    from jaxrace.problem import map_limits
-
     a_par, a_perp = (np.asarray(a, np.float64) for a in
-                     map_limits(jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), cmap),
-                                jnp.asarray(c0, jnp.float32)))
+                     _limits_at_jit(jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), cmap),
+                                    jnp.asarray(c0, jnp.float32)))
     track = problem.track
     sdf0, grad0 = sdf_and_gradient(track.sdf, track.sdf_origin, float(track.sdf_resolution), c0)
     params = problem.params
@@ -336,7 +330,7 @@ def nlp_polish(problem, theta, cmap: ConstraintMap | None = None, *, factor: int
     problem = dataclasses.replace(problem, spec=spec)
     best = dense_check(problem, theta_r, cmap)
     start_lap_time = best.lap_time
-    net = nurbs.control_net(jnp.asarray(theta_r), spec)
+    net = control_net_jit(jnp.asarray(theta_r), spec)
     P, W, t = (np.asarray(a, np.float64) for a in net)
     R = rational_basis(W, t, spec.degree, sample_parameters(t, per_span))
     rows0, cols0, vals0 = R[0]
