@@ -270,8 +270,11 @@ def test_stop_and_resume_a_real_optimisation(client):
     r = client.get(f"/api/jobs/{jid}/files/raceline.csv")
     assert r.status_code == 200 and r.content == (folder / "raceline.csv").read_bytes()
     assert client.post(f"/api/jobs/{jid}/resume", headers=H).status_code == 409
-    # the finished raceline is the track's curve now
-    assert client.get("/api/tracks/oval").json()["curve"]["origin"] == jid
+    # the finished raceline is the track's curve now, on the IPOPT polish's refined spec
+    curve = client.get("/api/tracks/oval").json()["curve"]
+    assert curve["origin"] == jid
+    assert curve["n_control"] == summary["n_control"] == summary["ipopt_polish"]["n_control"] > 12
+    assert curve["lap_time"] == pytest.approx(summary["lap_time_s"], rel=0.01)
 
 
 def test_files_are_served_only_from_the_manifest(client):

@@ -75,7 +75,7 @@ def run_optimize(job: Job, manager: JobManager) -> None:
         result = optimize.optimize(problem, theta0=job.theta0, callback=publisher,
                                    checkpoint=out / "checkpoint.npz", resume=run.resumed)
         run.record("checkpoint.npz")
-        job.curve = curve_view(problem, result.theta)
+        job.curve = curve_view(problem, result.theta, result.spec)
         _adopt_curve(job, result.theta, result.spec)
         if job.stop_event.is_set():
             _stopped_optimize(job, result)

@@ -308,7 +308,9 @@ def curve_view(problem, theta, spec=None, cmap=None) -> dict:
 
     from jaxrace.problem import terms, wide_dtype
 
-    spec = problem.spec if spec is None else spec
+    if spec is not None and spec != problem.spec:   # a refined curve (the IPOPT polish)
+        problem = dataclasses.replace(problem, spec=spec)
+    spec = problem.spec
     cmap = problem.cmap if cmap is None else cmap
     theta = np.asarray(theta, dtype=np.float64)
     t = terms(problem, theta, cmap)
