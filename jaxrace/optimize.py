@@ -162,9 +162,7 @@ def _dense_arrays(theta, spec: nurbs.NurbsSpec, n_opt: int, n_dense: int, combin
     samples and the dense profiles there."""
     opt = objective_terms(theta, spec, n_opt, objective_sdf.values, objective_sdf.origin,
                           objective_sdf.resolution, cmap, params, combined=combined)
-    coarse = nurbs.evaluate(theta, spec, n_opt)
-    a_par, a_perp = map_limits(cmap, coarse.c)
-    T_opt = timing.lap_time(coarse.d1, coarse.d2, a_par, a_perp, v_max, combined)
+    T_opt = opt.T      # the lap time the optimiser saw
     dense = nurbs.evaluate(theta, spec, n_dense)
     a_par, a_perp = map_limits(cmap, dense.c)
     T_dense = timing.lap_time(dense.d1, dense.d2, a_par, a_perp, v_max, combined)

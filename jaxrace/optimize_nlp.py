@@ -168,6 +168,15 @@ def rational_basis(W, t, degree: int, u):
     return [(rows, cols.ravel(), R.ravel()) for R in (R0, R1, R2)]
 
 
+def apply_basis(triplet, P, S: int) -> np.ndarray:
+    """One ``rational_basis`` triplet applied to control points P (n, 2): (S, 2) samples
+    (of c, c' or c'', whichever the triplet is)."""
+    rows, cols, vals = triplet
+    out = np.zeros((S, 2))
+    np.add.at(out, rows, vals[:, None] * np.asarray(P, np.float64)[cols])
+    return out
+
+
 # ----------------------------------------------------------------------------- one round
 
 class RoundLimits(NamedTuple):
@@ -177,7 +186,8 @@ class RoundLimits(NamedTuple):
       v_max: speed limit [m/s]; a_par, a_perp: (S,) acceleration limits [m/s^2] (the map at
       the round's start curve); kappa_max: curvature limit [1/m]; combined: ellipse (True)
       or box; margin: clearance [m]; sdf0: (S,) signed distance [m] and grad0: (S, 2) its
-      gradient at the start curve.
+      gradient at the start curve; c0: (S, 2) the start curve's samples [m] (where the
+      walls are linearised).
     """
 
     v_max: float
@@ -188,6 +198,7 @@ class RoundLimits(NamedTuple):
     margin: float
     sdf0: np.ndarray
     grad0: np.ndarray
+    c0: np.ndarray
 
 
 class RoundNlp(NamedTuple):
@@ -195,7 +206,7 @@ class RoundNlp(NamedTuple):
 
     Attributes:
       solver: the casadi IPOPT solver (x = (Px, Py, T / T0), parameters ``PARAMETERS``);
-      R: the three sparse (S, n) casadi DM of the rational basis; n, S: control points, samples;
+      R: the ``rational_basis`` triplets it was built on; n, S: control points, samples;
       n_le: rows of the limits (<= 0) before the S wall rows (>= 0).
     """
 
@@ -253,7 +264,7 @@ def build_nlp(R, n: int, combined: bool) -> RoundNlp:
     solver = ca.nlpsol("raceline_nlp", "ipopt", nlp, {
         "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
         "ipopt.tol": IPOPT_TOL, "ipopt.max_iter": IPOPT_MAX_ITER, "ipopt.mu_init": IPOPT_MU_INIT})
-    return RoundNlp(solver, Rm, n, S, int(g_le.shape[0]))
+    return RoundNlp(solver, R, n, S, int(g_le.shape[0]))
 
 
 def solve_round(nlp: RoundNlp, P0: np.ndarray, T0: float, lim: RoundLimits, trust: float):
@@ -266,11 +277,9 @@ def solve_round(nlp: RoundNlp, P0: np.ndarray, T0: float, lim: RoundLimits, trus
     Returns:
       (P (n, 2), T [s], {"status", "iterations", "lap_time_nlp"}).
     """
-    import casadi as ca
-
     n, S = nlp.n, nlp.S
-    c0, r1 = (np.stack([np.asarray(ca.mtimes(Rd, ca.DM(P0[:, k]))).ravel() for k in range(2)], 1)
-              for Rd in nlp.R[:2])
+    c0 = lim.c0
+    r1 = apply_basis(nlp.R[1], P0, S)
     q = float(np.mean(np.sum(r1 * r1, axis=1)))
     values = [T0, q, lim.v_max, lim.kappa_max, lim.margin, lim.a_par, lim.a_perp, lim.sdf0,
               lim.grad0[:, 0], lim.grad0[:, 1], c0[:, 0], c0[:, 1]]
@@ -306,7 +315,8 @@ def round_limits(problem, cmap: ConstraintMap, c0: np.ndarray) -> RoundLimits:
     sdf0, grad0 = sdf_and_gradient(track.sdf, track.sdf_origin, float(track.sdf_resolution), c0)
     params = problem.params
     return RoundLimits(float(params.v_max), a_par, a_perp, float(params.kappa_max),
-                       bool(problem.combined), float(params.margin), sdf0, grad0)
+                       bool(problem.combined), float(params.margin), sdf0, grad0,
+                       np.asarray(c0, np.float64))
 
 
 # ----------------------------------------------------------------------------- the stage
@@ -333,7 +343,7 @@ def nlp_polish(problem, theta, cmap: ConstraintMap | None = None, *, factor: int
     net = control_net_jit(jnp.asarray(theta_r), spec)
     P, W, t = (np.asarray(a, np.float64) for a in net)
     R = rational_basis(W, t, spec.degree, sample_parameters(t, per_span))
-    rows0, cols0, vals0 = R[0]
+    S = int(R[0][0].max()) + 1
     nlp = build_nlp(R, spec.n_control, bool(problem.combined)) if rounds > 0 else None
     tail = np.asarray(theta_r)[2 * spec.n_control:]   # weights and knots stay fixed
     best_theta, log, T = theta_r, [], best.lap_time
@@ -341,10 +351,8 @@ def nlp_polish(problem, theta, cmap: ConstraintMap | None = None, *, factor: int
         t0 = time.perf_counter()
         if not (math.isfinite(T) and T > 0):
             break
-        c0 = np.zeros((rows0.max() + 1, 2))
-        np.add.at(c0, rows0, vals0[:, None] * P[cols0])
-        P_new, _, info = solve_round(nlp, P, T, round_limits(problem, cmap, c0),
-                                     TRUST_REGION[min(k, len(TRUST_REGION) - 1)])
+        lim = round_limits(problem, cmap, apply_basis(R[0], P, S))
+        P_new, _, info = solve_round(nlp, P, T, lim, TRUST_REGION[min(k, len(TRUST_REGION) - 1)])
         candidate = np.concatenate([P_new.ravel(), tail])
         check = dense_check(problem, candidate, cmap)
         kept = bool(check.feasible and check.lap_time < best.lap_time)
