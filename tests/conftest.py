@@ -17,6 +17,14 @@ SHARED_TRACKS = Path(os.environ.get("JAXRACE_SHARED_TRACKS", REPO.parent / "shar
 SHARED_MAPS = ["f1_aut", "wall1", "Operngasse_9", "levine", "JFR_racingv5"]
 
 
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto`` (pyproject's addopts): one pytest worker per core, at most 4. Most of the
+    suite's time is XLA compiling, which runs on one core, so on CI's 2 cores two workers
+    took the suite from 1094 s to 723 s; each worker holds its own JAX (about 1.5 GB)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, min(int(cores or 1), 4))
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
     """Drop JAX's compiled programs after every test module. Each XLA:CPU executable holds about
