@@ -10,7 +10,7 @@ from jaxrace.cli_args import (_add_config_args, _add_out_args, _add_track_source
                               config_from_args, load_track)
 from jaxrace.cli_optimize import _open_run, _static_phase, _stopped
 from jaxrace.run_callbacks import LapPrinter, LoopCheckpoint
-from jaxrace.run_options import enable_compile_cache, resolve_auto
+from jaxrace.run_options import enable_compile_cache, preload_plotting, resolve_auto
 
 
 def cmd_adapt(args) -> int:
@@ -40,6 +40,7 @@ def _adapt_in(args, config, track, friction, out, run, stop, ident) -> int:
     print(f"jaxrace adapt: {track.name}, scenario {config.adapt.scenario}, {laps} laps -> {out}",
           file=sys.stderr)
     problem = RacelineProblem.create(config, track)
+    preload_plotting(args)
     ckpt = out / "adapt_checkpoint.npz"
     start = _adapt_start(problem, out, run, stop, ident, ckpt)
     if start is None:

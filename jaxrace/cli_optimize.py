@@ -7,7 +7,7 @@ import sys
 from jaxrace.cli_args import (_add_config_args, _add_out_args, _add_track_source, _print_written,
                               config_from_args, load_track)
 from jaxrace.run_callbacks import ProgressPrinter
-from jaxrace.run_options import enable_compile_cache, resolve_auto
+from jaxrace.run_options import enable_compile_cache, preload_plotting, resolve_auto
 
 
 def _static_phase(problem, out, resume: bool, prefix: str, stop=None):
@@ -79,6 +79,7 @@ def _optimize_in(args, config, track, out, run, stop) -> int:
           f"{config.optimizer.n_control} control points, {config.optimizer.generations} generations "
           f"-> {out}", file=sys.stderr)
     problem = RacelineProblem.create(config, track)
+    preload_plotting(args)
     result = _static_phase(problem, out, run.resumed, "optimize", stop)
     run.record("checkpoint.npz")
     if stop.requested:

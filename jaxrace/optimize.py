@@ -18,6 +18,8 @@ Nothing here prints or writes files: progress goes to a callback, files to
 """
 from __future__ import annotations
 
+import concurrent.futures
+import contextlib
 import dataclasses
 import math
 import time
@@ -34,7 +36,8 @@ from jaxrace.constraint_map import ConstraintMap, scale_at
 from jaxrace.grid import bilinear
 from jaxrace.min_curvature import mincurv
 from jaxrace.objective import ObjectiveParams, objective_terms, penalties
-from jaxrace.optimize_nlp import nlp_factor, nlp_polish
+from jaxrace.optimize_nlp import basis_pattern, build_nlp, nlp_factor, nlp_polish
+from jaxrace.program_cache import cached_jit
 from jaxrace.problem import (RacelineProblem, first_curve, map_limits, speed_limits, terms,
                              wide_dtype)
 
@@ -176,7 +179,7 @@ def _dense_arrays(theta, spec: nurbs.NurbsSpec, n_opt: int, n_dense: int, combin
             "v": at_T.v, "a_par": jnp.abs(at_T.a_par), "a_perp": jnp.abs(at_T.a_perp)}
 
 
-_dense_arrays_jit = jax.jit(_dense_arrays, static_argnums=(1, 2, 3, 4))
+_dense_arrays_jit = cached_jit(_dense_arrays, static_argnums=(1, 2, 3, 4))
 
 
 def dense_check(problem: RacelineProblem, theta, cmap: ConstraintMap | None = None) -> DenseCheck:
@@ -257,18 +260,20 @@ def optimize(problem: RacelineProblem, cmap: ConstraintMap | None = None, *, the
     theta0 = np.asarray(initial_theta(problem, cmap) if theta0 is None else theta0, np.float64)
     initial_T = terms(problem, theta0, cmap)["T"]
     resume_from = checkpoint if (resume and checkpoint and _is_file(checkpoint)) else None
-    res = cmaes.run(problem.cost_fn(), theta0, o.sigma0, objective_args=problem.objective_args(cmap),
-                    callback=callback, checkpoint=checkpoint, resume_from=resume_from,
-                    **cma_options(problem, gens, o.seed))
-    theta = np.asarray(res.best_x, dtype=np.float64)
-    cma_T = terms(problem, theta, cmap)["T"]
-    if o.polish_steps > 0:
-        theta = polish(problem, theta, cmap)
-    nlp = None
-    if o.nlp_refine > 0:
-        nlp = nlp_polish(problem, theta, cmap, factor=nlp_factor(problem), per_span=o.nlp_per_span,
-                         rounds=o.nlp_rounds)
-        theta, problem = nlp.theta, dataclasses.replace(problem, spec=nlp.spec)
+    with _nlp_beside(problem) as ipopt:
+        res = cmaes.run(problem.cost_fn(), theta0, o.sigma0,
+                        objective_args=problem.objective_args(cmap), callback=callback,
+                        checkpoint=checkpoint, resume_from=resume_from,
+                        **cma_options(problem, gens, o.seed))
+        theta = np.asarray(res.best_x, dtype=np.float64)
+        cma_T = terms(problem, theta, cmap)["T"]
+        if o.polish_steps > 0:
+            theta = polish(problem, theta, cmap)
+        nlp = None
+        if o.nlp_refine > 0:
+            nlp = nlp_polish(problem, theta, cmap, factor=nlp_factor(problem),
+                             per_span=o.nlp_per_span, rounds=o.nlp_rounds, nlp=ipopt.result())
+            theta, problem = nlp.theta, dataclasses.replace(problem, spec=nlp.spec)
     check = dense_check(problem, theta, cmap) if nlp is None else nlp.check
     t = check.terms
     if not check.feasible:
@@ -281,6 +286,23 @@ def optimize(problem: RacelineProblem, cmap: ConstraintMap | None = None, *, the
                           generations=int(res.generations),
                           wall_time=time.perf_counter() - t_start, stop_reason=res.stop_reason,
                           cma_state=res.state, constraint_map=cmap, config=config, nlp=nlp)
+
+
+@contextlib.contextmanager
+def _nlp_beside(problem: RacelineProblem):
+    """The IPOPT polish's solver built in a thread while CMA-ES and the optax polish run (its
+    derivatives take about a second of casadi, which needs only the refined layout); yields
+    a future (its result None when the polish is off)."""
+    o = problem.config.optimizer
+    if o.nlp_refine <= 0 or o.nlp_rounds <= 0:
+        done = concurrent.futures.Future()
+        done.set_result(None)
+        yield done
+        return
+    n = nlp_factor(problem) * problem.spec.n_control
+    cols = basis_pattern(n, o.nlp_per_span, problem.spec.degree)
+    with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="jaxrace-nlp") as pool:
+        yield pool.submit(build_nlp, cols, n, bool(problem.combined))
 
 
 def _is_file(path) -> bool:
@@ -354,7 +376,8 @@ def polish_stages(problem: RacelineProblem, theta, cmap: ConstraintMap, per_stag
     return best
 
 
-_polish_jit = jax.jit(polish_stages, static_argnums=(3, 4))
+#: compiled once per layout; with the program cache on, traced once per layout and machine
+_polish_jit = cached_jit(polish_stages, static_argnums=(3, 4))
 
 
 def polish_per_stage(steps: int) -> int:

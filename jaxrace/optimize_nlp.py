@@ -205,13 +205,14 @@ class RoundNlp(NamedTuple):
     """The NLP of ``nlp_polish``, built once and solved every round (``build_nlp``).
 
     Attributes:
-      solver: the casadi IPOPT solver (x = (Px, Py, T / T0), parameters ``PARAMETERS``);
-      R: the ``rational_basis`` triplets it was built on; n, S: control points, samples;
-      n_le: rows of the limits (<= 0) before the S wall rows (>= 0).
+      solver: the casadi IPOPT solver (x = (Px, Py, T / T0), parameters ``PARAMETERS`` then
+        the basis values); cols: (S, degree + 1) the control point of each basis value (the
+        basis's sparsity, ``basis_columns``); n, S: control points, samples; n_le: rows of
+        the limits (<= 0) before the S wall rows (>= 0).
     """
 
     solver: object
-    R: list
+    cols: np.ndarray
     n: int
     S: int
     n_le: int
@@ -222,16 +223,38 @@ PARAMETERS = ("T0", "q", "v_max", "kappa_max", "margin", "a_par", "a_perp", "sdf
               "grad0_y", "c0_x", "c0_y")
 
 
-def _constraints(R, P, tau, par: dict, combined: bool):
+def basis_columns(R) -> np.ndarray:
+    """(S, degree + 1) the control point index of every entry of ``rational_basis`` triplets."""
+    rows, cols, _ = R[0]
+    return np.asarray(cols).reshape(int(rows.max()) + 1, -1)
+
+
+def basis_pattern(n: int, per_span: int, degree: int = 3) -> np.ndarray:
+    """``basis_columns`` of ``per_span`` samples per span from each knot on (the samples of
+    ``sample_parameters``): sample k lies in span ``k // per_span``, whose basis functions
+    are the ``degree + 1`` control points from it on. The NLP can be built from this before
+    the curve is known."""
+    span = np.arange(n * per_span) // per_span
+    return (span[:, None] + np.arange(degree + 1)[None, :]) % n
+
+
+def _constraints(B, cols, P, tau, par: dict, combined: bool):
     """The limits of every sample as casadi rows: (g_le <= 0, walls >= 0), each of order 1.
 
-    R: three sparse (S, n) casadi DM; P: (Px, Py) SX (n,); tau = T / T0 (SX scalar); par: the
-    ``PARAMETERS`` as SX (q: mean |c'|^2 of the start [m^2], which scales the rows).
+    B: three (S (degree + 1),) SX, the values of R0, R1, R2 (``rational_basis``); cols:
+    their control points (``basis_columns``); P: (Px, Py) SX (n,); tau = T / T0 (SX scalar);
+    par: the ``PARAMETERS`` as SX (q: mean |c'|^2 of the start [m^2], which scales the rows).
     """
     import casadi as ca
 
+    S, width = cols.shape
+
+    def times(Bd, Pk):   # (R P)_k = sum_j R[k, j] P[cols[k, j]]
+        Bm = ca.reshape(Bd, width, S).T
+        return sum(Bm[:, j] * Pk[cols[:, j].tolist()] for j in range(width))
+
     T0, q, k = par["T0"], par["q"], par["kappa_max"]
-    (cx, cy), (d1x, d1y), (d2x, d2y) = ([ca.mtimes(Rd, Pk) for Pk in P] for Rd in R)
+    (cx, cy), (d1x, d1y), (d2x, d2y) = ([times(Bd, Pk) for Pk in P] for Bd in B)
     sp2 = d1x * d1x + d1y * d1y                   # |c'|^2 = (T v)^2
     dot = (d1x * d2x + d1y * d2y) / T0 ** 2        # |c'| a_par T^2 / T0^2
     crs = (d1x * d2y - d1y * d2x) / T0 ** 2        # |c'| a_perp T^2 / T0^2
@@ -248,43 +271,48 @@ def _constraints(R, P, tau, par: dict, combined: bool):
     return g_le, walls
 
 
-def build_nlp(R, n: int, combined: bool) -> RoundNlp:
-    """The IPOPT solver of ``min T`` over n control points at the samples of R (the
-    ``rational_basis`` triplets); the limits, walls and start are parameters, so every round
-    reuses it (building the solver's derivatives costs about as much as a solve)."""
+def build_nlp(cols: np.ndarray, n: int, combined: bool) -> RoundNlp:
+    """The IPOPT solver of ``min T`` over n control points at S samples whose basis has the
+    sparsity ``cols`` (S, degree + 1) (``basis_columns`` / ``basis_pattern``). The basis
+    values, limits, walls and start are parameters, so every round reuses it, and it can be
+    built before the curve is known (building the derivatives costs about a solve)."""
     import casadi as ca
 
-    S = int(R[0][0].max()) + 1
-    Rm = [ca.DM.triplet(rows.tolist(), cols.tolist(), ca.DM(vals), S, n) for rows, cols, vals in R]
+    cols = np.asarray(cols, dtype=np.int64)
+    S = cols.shape[0]
     Px, Py, tau = ca.SX.sym("Px", n), ca.SX.sym("Py", n), ca.SX.sym("tau")
     par = {name: ca.SX.sym(name, 1 if i < 5 else S) for i, name in enumerate(PARAMETERS)}
-    g_le, walls = _constraints(Rm, (Px, Py), tau, par, combined)
+    B = [ca.SX.sym(f"R{d}", cols.size) for d in range(3)]
+    g_le, walls = _constraints(B, cols, (Px, Py), tau, par, combined)
     nlp = {"x": ca.vertcat(Px, Py, tau), "f": tau, "g": ca.vertcat(g_le, walls),
-           "p": ca.vertcat(*par.values())}
+           "p": ca.vertcat(*par.values(), *B)}
     solver = ca.nlpsol("raceline_nlp", "ipopt", nlp, {
         "ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
         "ipopt.tol": IPOPT_TOL, "ipopt.max_iter": IPOPT_MAX_ITER, "ipopt.mu_init": IPOPT_MU_INIT})
-    return RoundNlp(solver, R, n, S, int(g_le.shape[0]))
+    return RoundNlp(solver, cols, n, S, int(g_le.shape[0]))
 
 
-def solve_round(nlp: RoundNlp, P0: np.ndarray, T0: float, lim: RoundLimits, trust: float):
+def solve_round(nlp: RoundNlp, R, P0: np.ndarray, T0: float, lim: RoundLimits, trust: float):
     """One IPOPT solve: ``min T`` over the control points within ``trust`` of P0 (n, 2).
 
     Args:
-      nlp: ``build_nlp``'s solver; P0: start control points [m]; T0: start lap time [s]
+      nlp: ``build_nlp``'s solver; R: the ``rational_basis`` triplets at its samples (their
+        sparsity must be ``nlp.cols``); P0: start control points [m]; T0: start lap time [s]
         (scales T); lim: RoundLimits at the start curve; trust [m].
 
     Returns:
       (P (n, 2), T [s], {"status", "iterations", "lap_time_nlp"}).
     """
     n, S = nlp.n, nlp.S
+    if basis_columns(R).shape != nlp.cols.shape or not np.array_equal(basis_columns(R), nlp.cols):
+        raise ValueError("solve_round: the basis's sparsity is not the one the NLP was built for")
     c0 = lim.c0
-    r1 = apply_basis(nlp.R[1], P0, S)
+    r1 = apply_basis(R[1], P0, S)
     q = float(np.mean(np.sum(r1 * r1, axis=1)))
     values = [T0, q, lim.v_max, lim.kappa_max, lim.margin, lim.a_par, lim.a_perp, lim.sdf0,
               lim.grad0[:, 0], lim.grad0[:, 1], c0[:, 0], c0[:, 1]]
     p = np.concatenate([np.broadcast_to(np.asarray(v, np.float64), (1 if i < 5 else S,))
-                        for i, v in enumerate(values)])
+                        for i, v in enumerate(values)] + [np.asarray(Rd[2], np.float64) for Rd in R])
     x0 = np.concatenate([P0[:, 0], P0[:, 1], [1.0]])
     box = np.full(2 * n, trust)
     sol = nlp.solver(x0=x0, p=p, lbx=np.concatenate([x0[:-1] - box, [0.5]]),
@@ -322,12 +350,14 @@ def round_limits(problem, cmap: ConstraintMap, c0: np.ndarray) -> RoundLimits:
 # ----------------------------------------------------------------------------- the stage
 
 def nlp_polish(problem, theta, cmap: ConstraintMap | None = None, *, factor: int = 4,
-               per_span: int = 8, rounds: int = 2) -> NlpPolishResult:
+               per_span: int = 8, rounds: int = 2, nlp: RoundNlp | None = None) -> NlpPolishResult:
     """The IPOPT polish of ``theta`` (4n,) on ``cmap`` (default: the problem's nominal map).
 
     Args:
       factor: spans per span of the start (``refine``); per_span: samples per refined span;
-      rounds: IPOPT rounds (trust regions ``TRUST_REGION``, the last repeated).
+      rounds: IPOPT rounds (trust regions ``TRUST_REGION``, the last repeated);
+      nlp: the solver if built already (``build_nlp(basis_pattern(factor n, per_span), ...)``,
+        e.g. beside CMA-ES); rebuilt here if its sparsity is not this curve's.
 
     Returns:
       NlpPolishResult (the refined start if no round improved the dense-checked lap time).
@@ -344,7 +374,10 @@ def nlp_polish(problem, theta, cmap: ConstraintMap | None = None, *, factor: int
     P, W, t = (np.asarray(a, np.float64) for a in net)
     R = rational_basis(W, t, spec.degree, sample_parameters(t, per_span))
     S = int(R[0][0].max()) + 1
-    nlp = build_nlp(R, spec.n_control, bool(problem.combined)) if rounds > 0 else None
+    cols = basis_columns(R)
+    if rounds > 0 and (nlp is None or nlp.n != spec.n_control or nlp.cols.shape != cols.shape
+                       or not np.array_equal(nlp.cols, cols)):
+        nlp = build_nlp(cols, spec.n_control, bool(problem.combined))
     tail = np.asarray(theta_r)[2 * spec.n_control:]   # weights and knots stay fixed
     best_theta, log, T = theta_r, [], best.lap_time
     for k in range(max(int(rounds), 0)):
@@ -352,7 +385,7 @@ def nlp_polish(problem, theta, cmap: ConstraintMap | None = None, *, factor: int
         if not (math.isfinite(T) and T > 0):
             break
         lim = round_limits(problem, cmap, apply_basis(R[0], P, S))
-        P_new, _, info = solve_round(nlp, P, T, lim, TRUST_REGION[min(k, len(TRUST_REGION) - 1)])
+        P_new, _, info = solve_round(nlp, R, P, T, lim, TRUST_REGION[min(k, len(TRUST_REGION) - 1)])
         candidate = np.concatenate([P_new.ravel(), tail])
         check = dense_check(problem, candidate, cmap)
         kept = bool(check.feasible and check.lap_time < best.lap_time)

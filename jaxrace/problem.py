@@ -34,6 +34,7 @@ from jaxrace.grid import Grid, bilinear_np
 from jaxrace.mpc import MPCConfig, MPCWeights
 from jaxrace.objective import ObjectiveParams, make_objective, objective_terms
 from jaxrace.plant import PlantParams
+from jaxrace.program_cache import cached_jit
 from jaxrace.sim import SimSettings
 from jaxrace.vehicle import VehicleParams
 
@@ -393,6 +394,7 @@ def _population_cost(spec: nurbs.NurbsSpec, n_samples: int, combined: bool) -> C
     def cost(thetas, sdf: Grid, cmap, params):
         return terms(thetas, sdf.values, sdf.origin, sdf.resolution, cmap, params).cost
 
+    cost.program_key = ("population_cost", spec, int(n_samples), bool(combined))
     return cost
 
 
@@ -417,7 +419,7 @@ def terms(problem: RacelineProblem, theta, cmap: ConstraintMap | None = None,
     return {k: float(v) for k, v in t._asdict().items()}
 
 
-_terms_jit = jax.jit(objective_terms, static_argnums=(1, 2), static_argnames=("method", "combined"))
+_terms_jit = cached_jit(objective_terms, static_argnums=(1, 2), static_argnames=("method", "combined"))
 
 
 def first_curve(problem: RacelineProblem, path, cmap: ConstraintMap | None = None) -> np.ndarray:

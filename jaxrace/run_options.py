@@ -30,8 +30,11 @@ def resolve_auto(config, args, track):
 
 
 def enable_compile_cache(args) -> None:
-    """JAX's persistent compilation cache in the user cache folder (unless ``--no-cache`` or
-    ``JAXRACE_NO_CACHE=1``): a second run of the same layout skips most compilation."""
+    """JAX's persistent compilation cache and jaxrace's program cache in the user cache folder
+    (unless ``--no-cache`` or ``JAXRACE_NO_CACHE=1``): a second run of the same layout skips
+    most compilation (``jaxrace/jax``) and the tracing of its largest programs
+    (``jaxrace/programs``, ``jaxrace.program_cache``; ``JAXRACE_NO_PROGRAM_CACHE=1`` keeps
+    that one off)."""
     import os
     from pathlib import Path
 
@@ -47,3 +50,28 @@ def enable_compile_cache(args) -> None:
     jax.config.update("jax_compilation_cache_dir", str(base))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    from jaxrace import program_cache
+    if os.environ.get("JAXRACE_NO_PROGRAM_CACHE") == "1":   # the compilation cache alone
+        return
+    try:
+        program_cache.enable(base.parent / "programs")
+    except OSError:
+        pass
+
+
+def preload_plotting(args) -> None:
+    """Import matplotlib's pyplot in a background thread (unless ``--no-plots``): its ~1 s of
+    imports then overlaps the optimiser, which waits on XLA without holding the GIL, instead
+    of coming after it when the figures are drawn."""
+    if getattr(args, "no_plots", False):
+        return
+    import threading
+
+    def load():
+        try:
+            import matplotlib.collections  # noqa: F401
+            import matplotlib.pyplot  # noqa: F401
+        except Exception:   # the figures' own import reports it
+            pass
+
+    threading.Thread(target=load, name="jaxrace-preload-pyplot", daemon=True).start()

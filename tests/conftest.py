@@ -35,6 +35,16 @@ def _release_compiled_programs():
     jax.clear_caches()
 
 
+@pytest.fixture(autouse=True)
+def _program_cache_off_after_each_test():
+    """A command-line test switches jaxrace's program cache on (``enable_compile_cache``);
+    off again after it, so no later test in the worker runs programs traced before it
+    (one that monkeypatches a traced function would not see its patch)."""
+    yield
+    from jaxrace import program_cache
+    program_cache.disable()
+
+
 @pytest.fixture(scope="session")
 def shared_tracks() -> Path:
     """Folder with the five real F1TENTH maps (../shared/tracks), never copied into the repo."""

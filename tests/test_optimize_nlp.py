@@ -10,7 +10,7 @@ import pytest
 from jaxrace import nurbs, optimize, timing
 from jaxrace.config import load
 from jaxrace.grid import bilinear
-from jaxrace.optimize_nlp import (build_nlp, nlp_factor, nlp_polish, rational_basis, refine,
+from jaxrace.optimize_nlp import (basis_columns, build_nlp, nlp_factor, nlp_polish, rational_basis, refine,
                                   round_limits, sample_parameters, sdf_and_gradient, solve_round)
 from jaxrace.problem import RacelineProblem, loop_config
 from jaxrace.track import Track
@@ -98,7 +98,8 @@ def test_the_nlp_limits_are_the_time_scaling_of_jaxrace_timing(annulus):
     R = rational_basis(W, t, 3, u)
     lim = round_limits(problem, problem.cmap, _apply(R[0], P, u.size))
     T0 = float(optimize.dense_check(problem, theta).lap_time)
-    P_new, T, info = solve_round(build_nlp(R, P.shape[0], False), P, T0, lim, trust=0.1)
+    P_new, T, info = solve_round(build_nlp(basis_columns(R), P.shape[0], False), R, P, T0, lim,
+                                 trust=0.1)
     assert info["status"] == "Solve_Succeeded", info
     d1, d2 = _apply(R[1], P_new, u.size), _apply(R[2], P_new, u.size)
     T_ref = float(timing.lap_time(jnp.asarray(d1), jnp.asarray(d2), lim.a_par, lim.a_perp,

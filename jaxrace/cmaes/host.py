@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from jaxrace.program_cache import cached_jit
 from jaxrace.cmaes.strategy import CMAState, _should_stop, float_dtype, generation_step
 
 
@@ -59,7 +60,12 @@ def _block_fn(objective, objective_dtype, length, batched):
             stop, reason = _should_stop(state, params, options)
         return state, rec, stop, reason
 
-    return jax.jit(block)
+    # an objective that names its layout (``program_key``, e.g. the raceline cost's) lets the
+    # traced block persist across processes (``jaxrace.program_cache``)
+    key = getattr(objective, "program_key", None)
+    if key is None:
+        return jax.jit(block)
+    return cached_jit(block, key=(key, str(objective_dtype), int(length), bool(batched)))
 
 
 def _to_numpy(tree):

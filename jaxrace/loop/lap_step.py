@@ -15,6 +15,7 @@ from jaxrace.loop.tyres import (cap_to_friction, failure_nodes, floor_to_reading
 from jaxrace.optimize import polish_per_stage, polish_stages
 from jaxrace.problem import (RacelineProblem, feedback_params, map_limits, mpc_weights, plant_params,
                              sim_settings, slip_at, vehicle_params, wide_dtype)
+from jaxrace.program_cache import cached_jit
 from jaxrace.reference import Reference, reference_from_derivatives
 
 
@@ -410,6 +411,6 @@ def step(problem: RacelineProblem, state: LoopState, friction: Grid):
     return new, record
 
 
-step_jit = jax.jit(step)
-batch_step = jax.jit(jax.vmap(step, in_axes=(None, 0, 0)))
+step_jit = cached_jit(step)
+batch_step = cached_jit(jax.vmap(step, in_axes=(None, 0, 0)), key=("vmap", "step", (None, 0, 0)))
 batch_step.__doc__ = "``step`` vmapped over a leading axis of states and friction fields."
