@@ -95,7 +95,10 @@ def _versions() -> tuple:
 
 
 def _leaf_type(x) -> tuple:
-    """(shape, dtype, weak type) of a leaf; an array on several devices cannot be keyed."""
+    """(shape, dtype, weak type) of a leaf; an array on several devices cannot be keyed, nor
+    a tracer (a call inside another trace: jit, vmap, shard_map; plain jit inlines it)."""
+    if isinstance(x, jax.core.Tracer):
+        raise _Uncacheable("called inside a trace")
     sharding = getattr(x, "sharding", None)
     if sharding is not None and len(sharding.device_set) > 1:
         raise _Uncacheable("an argument is spread over several devices")

@@ -196,3 +196,13 @@ def test_a_function_outside_the_package_is_keyed_on_its_file(folder, tmp_path, m
     user_fn = importlib.import_module("user_fn")
     np.testing.assert_array_equal(np.asarray(cached_jit(user_fn.f)(x)), [0.0, 10.0, 20.0])
     assert len(_files(folder)) == 2
+
+
+def test_inside_another_trace_it_is_the_plain_jit(folder):
+    """Called with tracers (inside jit, vmap or the sweep's shard_map over CPU devices) the
+    call is inlined by plain jit; nothing is exported for it."""
+    f = cached_jit(halved)
+    x = jnp.arange(6.0).reshape(2, 3)
+    np.testing.assert_array_equal(np.asarray(jax.jit(lambda v: f(v) * 2.0)(x)), (0.5 * x + 1.0) * 2.0)
+    np.testing.assert_array_equal(np.asarray(jax.vmap(f)(x)), 0.5 * x + 1.0)
+    assert not _files(folder)
