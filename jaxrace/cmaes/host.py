@@ -15,8 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from jaxrace.program_cache import cached_jit
 from jaxrace.cmaes.strategy import CMAState, _should_stop, float_dtype, generation_step
+from jaxrace.program_cache import cached_jit
 
 
 class Progress(NamedTuple):
