@@ -171,10 +171,9 @@ def rational_basis(W, t, degree: int, u):
 def apply_basis(triplet, P, S: int) -> np.ndarray:
     """One ``rational_basis`` triplet applied to control points P (n, 2): (S, 2) samples
     (of c, c' or c'', whichever the triplet is)."""
-    rows, cols, vals = triplet
-    out = np.zeros((S, 2))
-    np.add.at(out, rows, vals[:, None] * np.asarray(P, np.float64)[cols])
-    return out
+    _, cols, vals = triplet    # rows are 0..S-1, each with degree + 1 entries in turn
+    terms = vals[:, None] * np.asarray(P, np.float64)[cols]
+    return terms.reshape(S, -1, 2).sum(axis=1)
 
 
 # ----------------------------------------------------------------------------- one round
@@ -216,6 +215,10 @@ class RoundNlp(NamedTuple):
     n: int
     S: int
     n_le: int
+
+    def fits(self, cols: np.ndarray) -> bool:
+        """Whether this solver was built for a basis of sparsity ``cols`` (``basis_columns``)."""
+        return self.cols.shape == cols.shape and bool(np.array_equal(self.cols, cols))
 
 
 #: The NLP's parameters, in order: scalars, then (S,) vectors (``RoundLimits`` and the start).
@@ -304,7 +307,7 @@ def solve_round(nlp: RoundNlp, R, P0: np.ndarray, T0: float, lim: RoundLimits, t
       (P (n, 2), T [s], {"status", "iterations", "lap_time_nlp"}).
     """
     n, S = nlp.n, nlp.S
-    if basis_columns(R).shape != nlp.cols.shape or not np.array_equal(basis_columns(R), nlp.cols):
+    if not nlp.fits(basis_columns(R)):
         raise ValueError("solve_round: the basis's sparsity is not the one the NLP was built for")
     c0 = lim.c0
     r1 = apply_basis(R[1], P0, S)
@@ -375,8 +378,7 @@ def nlp_polish(problem, theta, cmap: ConstraintMap | None = None, *, factor: int
     R = rational_basis(W, t, spec.degree, sample_parameters(t, per_span))
     S = int(R[0][0].max()) + 1
     cols = basis_columns(R)
-    if rounds > 0 and (nlp is None or nlp.n != spec.n_control or nlp.cols.shape != cols.shape
-                       or not np.array_equal(nlp.cols, cols)):
+    if rounds > 0 and (nlp is None or nlp.n != spec.n_control or not nlp.fits(cols)):
         nlp = build_nlp(cols, spec.n_control, bool(problem.combined))
     tail = np.asarray(theta_r)[2 * spec.n_control:]   # weights and knots stay fixed
     best_theta, log, T = theta_r, [], best.lap_time
