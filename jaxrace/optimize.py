@@ -339,7 +339,8 @@ def polish_stages(problem: RacelineProblem, theta, cmap: ConstraintMap, per_stag
     """optax Adam on ``smooth_cost``, ``per_stage`` steps per stage of ``schedule``
     ((learning rate, sharpness * T^2) pairs; a fresh Adam each stage); returns the
     parameters (4n,) with the lowest hard cost among the start and each stage's end.
-    Pure and jittable (``per_stage`` and ``schedule`` static); runs in ``theta``'s dtype."""
+    Pure and jittable (``schedule`` static; ``per_stage`` an int or a traced int32 ());
+    runs in ``theta``'s dtype."""
     dt = theta.dtype
     cast = lambda a: jnp.asarray(a, dt)  # noqa: E731
     sdf = jax.tree_util.tree_map(cast, problem.sdf)
@@ -365,8 +366,9 @@ def polish_stages(problem: RacelineProblem, theta, cmap: ConstraintMap, per_stag
             upd, state = opt.update(jnp.where(jnp.isfinite(g), g, 0.0), state, th)
             return (optax.apply_updates(th, upd), state), None
 
-        (current, _), _ = jax.lax.scan(adam_step, (current, opt.init(current)), None,
-                                       length=per_stage)
+        # a loop, not a scan of ``length``: a traced count serves every count with one program
+        current, _ = jax.lax.fori_loop(0, per_stage, lambda _, c: adam_step(c, None)[0],
+                                       (current, opt.init(current)))
         cost = hard(current).cost
         better = cost < best_cost
         return (current, jnp.where(better, current, best), jnp.where(better, cost, best_cost)), None
@@ -376,8 +378,22 @@ def polish_stages(problem: RacelineProblem, theta, cmap: ConstraintMap, per_stag
     return best
 
 
-#: compiled once per layout; with the program cache on, traced once per layout and machine
-_polish_jit = cached_jit(polish_stages, static_argnums=(3, 4))
+#: compiled once per layout (any step count); with the program cache on, traced once per
+#: layout and machine
+_polish_jit = cached_jit(polish_stages, static_argnums=(4,))
+
+
+def polish_compiled(problem: RacelineProblem, theta, cmap: ConstraintMap, steps: int,
+                    schedule=POLISH_SCHEDULE):
+    """``polish_stages`` of ``steps`` Adam steps in all as one compiled program per layout,
+    whatever ``steps`` and the problem's lap budget (the static polish and the closed loop's
+    replan between laps share it). ``theta`` (4n,) a JAX array; returns one."""
+    per_stage = jnp.asarray(max(int(steps) // len(schedule), 1), jnp.int32)
+    # polish_stages casts the map to theta's dtype: cast here, and one program serves a map
+    # of either dtype
+    cmap = jax.tree_util.tree_map(lambda a: jnp.asarray(a, theta.dtype), cmap)
+    return _polish_jit(problem.without_lap_budget(), theta, cmap, per_stage,
+                       tuple(tuple(float(v) for v in st) for st in schedule))
 
 
 def polish_per_stage(steps: int) -> int:
@@ -399,7 +415,5 @@ def polish(problem: RacelineProblem, theta, cmap: ConstraintMap | None = None,
     if steps <= 0:
         return theta
     cmap = problem.cmap if cmap is None else cmap
-    per_stage = max(steps // len(schedule), 1)
-    out = _polish_jit(problem, jnp.asarray(theta, wide_dtype()), cmap, per_stage,
-                      tuple(tuple(float(v) for v in st) for st in schedule))
+    out = polish_compiled(problem, jnp.asarray(theta, wide_dtype()), cmap, steps, schedule)
     return np.asarray(out, dtype=np.float64)

@@ -313,6 +313,11 @@ class RacelineProblem:
         """The same problem with a simulator budget for laps of about ``lap_time`` [s]."""
         return dataclasses.replace(self, sim_steps=lap_steps(self.config, lap_time))
 
+    def without_lap_budget(self) -> "RacelineProblem":
+        """The same problem as the planner sees it (no simulator budget): a program that never
+        simulates then has one key for the static phase and the loop."""
+        return self if self.sim_steps == 0 else dataclasses.replace(self, sim_steps=0)
+
     # static views -----------------------------------------------------------------
     @property
     def n_samples(self) -> int:

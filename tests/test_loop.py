@@ -93,6 +93,32 @@ def test_batched_step_equals_single_steps(setup):
     assert not np.allclose(b_state.M[0], b_state.M[2])
 
 
+def test_host_step_is_the_step_through_the_static_phase_programs(setup):
+    """``loop.run``'s ``host_step`` (drive and learn, then the replan through the static
+    phase's CMA-ES block and polish) gives ``step``'s lap, and compiles no replan of its own:
+    the CMA-ES block and the polish of the static phase serve it."""
+    from jaxrace import cmaes
+    track, config, problem, state = setup
+    assert config.adapt.generations_per_lap == config.optimizer.block   # the shared block
+    optimize.polish(problem.without_lap_budget(), state.theta, steps=10)  # the static's polish
+    blocks, polishes = cmaes._block_fn.cache_info().currsize, optimize._polish_jit._cache_size()
+    fr = friction(track, 1.05)
+    h_state, h_rec = loop.host_step(problem, state, fr)
+    assert cmaes._block_fn.cache_info().currsize == blocks
+    assert optimize._polish_jit._cache_size() == polishes
+    s_state, s_rec = loop.step_jit(problem, state, fr)
+    for name in ("planned_lap_time", "executed_lap_time", "max_e_hat", "map_min", "map_max"):
+        a, b = float(getattr(h_rec, name)), float(getattr(s_rec, name))
+        assert a == pytest.approx(b, rel=1e-7, abs=1e-12), (name, a, b)
+    assert int(h_rec.generations) == int(s_rec.generations) == int(h_state.generations)
+    np.testing.assert_allclose(h_state.M, s_state.M, rtol=1e-7, atol=1e-12)
+    np.testing.assert_allclose(h_rec.history, s_rec.history, rtol=1e-7)
+    # the raceline to 1 cm, as in the batched test above (the same arithmetic, fused otherwise)
+    np.testing.assert_allclose(h_state.theta, s_state.theta, rtol=0, atol=1e-2)
+    assert not np.allclose(h_state.theta, state.theta)     # it did replan
+    assert int(h_state.cma.generation) == int(s_state.cma.generation) == config.adapt.generations_per_lap
+
+
 def test_checkpoint_round_trip(setup):
     """A loop state and its laps survive the flat-array checkpoint exactly."""
     track, config, problem, state = setup

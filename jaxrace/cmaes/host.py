@@ -68,6 +68,22 @@ def _block_fn(objective, objective_dtype, length, batched):
     return cached_jit(block, key=(key, str(objective_dtype), int(length), bool(batched)))
 
 
+def compiled_generations(objective, objective_dtype, length: int):
+    """``run_generations`` of ``length`` generations as the compiled block ``run`` uses, so
+    a caller outside ``run`` (the closed loop's replan between laps) shares its program.
+
+    Returns:
+      ``f(state, params, options, key, args) -> (state, (best (length,), sigma (length,)))``.
+    """
+    fn = _compiled_block(objective, objective_dtype, int(length), False)
+
+    def generations(state, params, options, key, args=()):
+        state, rec, _, _ = fn(state, params, options, key, tuple(args), ())
+        return state, rec
+
+    return generations
+
+
 def _to_numpy(tree):
     return jax.tree_util.tree_map(np.asarray, tree)
 

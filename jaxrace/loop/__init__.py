@@ -19,10 +19,11 @@
 It is pure and jittable (the problem's configuration static) and ``jax.vmap``s over a
 batch of states and friction fields: that is how ``jaxrace sweep`` runs many
 scenarios and seeds in one compiled call. ``run`` is the thin host loop around it:
-it calls ``step``, hands each record to callbacks (progress line, checkpoint,
-plots) and stops on request.
+it calls ``step`` (as ``host_step``: drive and learn compiled alone, the replan through
+the static phase's own CMA-ES block and polish), hands each record to callbacks
+(progress line, checkpoint, plots) and stops on request.
 """
-from jaxrace.loop.host import (AdaptResult, Lap, adapt, final_raceline, lap_line, run,  # noqa: F401
+from jaxrace.loop.host import (AdaptResult, Lap, adapt, final_raceline, host_step, lap_line, run,  # noqa: F401
                                state_arrays, state_from_arrays, summary, to_host, unbatch)
 from jaxrace.loop.lap_step import (LapRecord, Learned, LoopGains, LoopState, _observed_range,  # noqa: F401
                                    arc_length_of, batch_step, cap_to_friction, drive, init_state, learn,

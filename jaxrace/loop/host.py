@@ -8,10 +8,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxrace import cmaes
 from jaxrace.constraint_map import ConstraintMap
 from jaxrace.grid import Grid
-from jaxrace.loop.lap_step import LapRecord, LoopState, init_state, state_map, step_jit
+from jaxrace.loop.lap_step import (LapRecord, LoopState, drive_and_learn, init_state, replan_settings,
+                                   replanned, state_map)
+from jaxrace.optimize import polish_compiled
 from jaxrace.problem import RacelineProblem
+from jaxrace.program_cache import cached_jit
 
 
 # ----------------------------------------------------------------------------- host loop
@@ -56,16 +60,45 @@ def unbatch(record, i: int):
     return jax.tree_util.tree_map(lambda a: a[i], record)
 
 
+_drive_and_learn_jit = cached_jit(drive_and_learn)
+_warm_start_jit = jax.jit(cmaes.warm_start)
+
+
+def host_step(problem: RacelineProblem, state: LoopState, friction: Grid):
+    """``step`` as three compiled programs: drive and learn, then the replan through the
+    static phase's own CMA-ES block (``cmaes.compiled_generations``, shared when
+    ``adapt.generations_per_lap`` equals ``optimizer.block``) and its polish
+    (``optimize.polish_compiled``).
+
+    Why: a first run compiles the replan once instead of twice, and three programs compile
+    faster than their fusion (kidney, 2 cores: 8.3 + 5.5 s apart against 16.4 s fused).
+    The same arithmetic as ``step``, fused differently, so equal to it up to rounding.
+    Returns (new LoopState, LapRecord).
+    """
+    driven = _drive_and_learn_jit(problem, state, friction)
+    a = problem.config.adapt
+    theta = driven.state.theta
+    params, options = replan_settings(problem)
+    generations = cmaes.compiled_generations(problem.cost_fn(), problem.dtype,
+                                             max(a.generations_per_lap, 1))
+    cma, (history, _) = generations(_warm_start_jit(driven.state.cma, theta), params, options,
+                                    driven.key, problem.objective_args(driven.plan))
+    best = jnp.where(cma.best_f < jnp.inf, cma.best_x, theta)
+    if a.polish_steps > 0:
+        best = polish_compiled(problem, best, driven.plan, a.polish_steps)
+    return replanned(driven, best, cma, history)
+
+
 def run(problem: RacelineProblem, state: LoopState, friction: Grid, laps: int,
         callbacks: Sequence[Callable] = ()) -> tuple[LoopState, list[Lap]]:
-    """The thin host loop: ``laps`` calls of ``step``; after each, every callback gets
+    """The thin host loop: ``laps`` calls of ``step`` (as ``host_step``); after each, every callback gets
     ``(state, lap: Lap)`` and a truthy return stops the loop after that lap.
 
     Laps are counted from ``state.lap``: a resumed state continues where it was.
     """
     out = []
     for _ in range(int(state.lap), int(laps)):
-        state, record = step_jit(problem, state, friction)
+        state, record = host_step(problem, state, friction)
         lap = to_host(record)
         out.append(lap)
         stop = [bool(cb(state, lap)) for cb in callbacks]

@@ -303,18 +303,24 @@ def _grip_errors(problem: RacelineProblem, cmap: ConstraintMap, lap: sim.LapResu
     return feedback.grip_errors(grip, m_planned, a.grip_safety, a.grip_min_cut)
 
 
+def replan_settings(problem: RacelineProblem):
+    """(CMAParams, StopOptions) of the warm CMA-ES between laps."""
+    o, a = problem.config.optimizer, problem.config.adapt
+    n, lam = problem.spec.size, problem.popsize
+    params = cmaes.default_params(n, lam, elitist_x0=True)
+    options = cmaes.default_stop(n, lam, o.sigma0 * max(o.std_control, o.std_weight, o.std_knot),
+                                 max_generations=a.generations_per_lap, max_evaluations=None)
+    return params, options
+
+
 def replan(problem: RacelineProblem, theta, cma_state: cmaes.CMAState, plan: ConstraintMap, key):
     """Warm CMA-ES (``adapt.generations_per_lap`` generations) then the polish on ``plan``.
 
     Returns:
       (theta (4n,), CMAState, history (G,) best cost per generation).
     """
-    cfg = problem.config
-    o, a = cfg.optimizer, cfg.adapt
-    n, lam = problem.spec.size, problem.popsize
-    params = cmaes.default_params(n, lam, elitist_x0=True)
-    options = cmaes.default_stop(n, lam, o.sigma0 * max(o.std_control, o.std_weight, o.std_knot),
-                                 max_generations=a.generations_per_lap, max_evaluations=None)
+    a = problem.config.adapt
+    params, options = replan_settings(problem)
     state = cmaes.warm_start(cma_state, theta)
     state, (history, _) = cmaes.run_generations(
         problem.cost_fn(), state, params, options, key, problem.objective_args(plan),
@@ -357,16 +363,23 @@ def start_lap(problem: RacelineProblem, state: LoopState, lap_no, crashed):
 
 # ----------------------------------------------------------------------------- the step
 
-def step(problem: RacelineProblem, state: LoopState, friction: Grid):
-    """One lap of the closed loop: drive -> blame and map update -> warm CMA-ES -> polish.
+class Driven(NamedTuple):
+    """The lap driven and learnt from, before the replan (``drive_and_learn``).
 
-    Args:
-      problem: the RacelineProblem (with a lap budget, ``with_lap_budget``).
-      state: LoopState; friction: Grid of mu (the truth the planner never sees).
-
-    Returns:
-      (new LoopState, LapRecord). Pure; ``jax.vmap(step, (None, 0, 0))`` runs a batch.
+    Attributes:
+      state: the next LoopState, but for ``theta``, ``cma`` and ``generations`` (the lap's).
+      record: the LapRecord, but for ``generations`` and ``history`` (None).
+      plan: ConstraintMap the replan optimises on; key: its PRNG key.
     """
+
+    state: LoopState
+    record: LapRecord
+    plan: ConstraintMap
+    key: jnp.ndarray
+
+
+def drive_and_learn(problem: RacelineProblem, state: LoopState, friction: Grid) -> Driven:
+    """Steps 1 and 2 of ``step``: drive the lap, then the blame regions and the map update."""
     g = state.gains
     lap_no = state.lap + 1
     cmap = state_map(problem, state)
@@ -388,10 +401,6 @@ def step(problem: RacelineProblem, state: LoopState, friction: Grid):
     learned = learned._replace(cmap=floor_to_readings(problem, capped, slip_mu, fitted, readings,
                                                       spared))
     scale = jnp.where(learned.failed, state.progress_scale * g.failure_backoff, state.progress_scale)
-    key = jax.random.fold_in(jax.random.PRNGKey(state.seed + lap_no), 0)
-    theta, cma, history = replan(problem, state.theta, state.cma,
-                                 planning_map(learned.cmap, g.explore), key)
-    generations = state.generations + cma.generation
     e = jnp.where(lap.valid, lap.e_hat, jnp.nan)
     any_valid = jnp.any(lap.valid)
     lo, hi = _observed_range(learned.cmap, problem.config.adapt.V0)
@@ -401,14 +410,36 @@ def step(problem: RacelineProblem, state: LoopState, friction: Grid):
         max_e_hat=jnp.where(any_valid, jnp.nanmax(e), jnp.nan),
         mean_e_hat=jnp.where(any_valid, jnp.nanmean(e), jnp.nan),
         crashed=lap.crashed, spun=lap.spun, failed=learned.failed, map_min=lo, map_max=hi,
-        cells_updated=learned.cells_updated, generations=generations,
-        path=lap.states[:, :2], valid=lap.valid, reference=ref.xy, history=history,
+        cells_updated=learned.cells_updated, generations=state.generations,
+        path=lap.states[:, :2], valid=lap.valid, reference=ref.xy, history=None,
         mpc_slip_mu=state.mpc_slip_mu if slip_on(problem) else jnp.zeros_like(state.mpc_slip_mu))
-    new = LoopState(theta=theta, cma=cma, M=learned.cmap.M, V=learned.cmap.V, progress_scale=scale,
-                    lap=lap_no, generations=generations, seed=state.seed, gains=g,
-                    M_perp=learned.cmap.M_perp, V_perp=learned.cmap.V_perp, mpc_slip_mu=slip_mu,
-                    started=_started(state) | (start_now & fitted), failure_nodes=spared)
-    return new, record
+    new = state._replace(M=learned.cmap.M, V=learned.cmap.V, progress_scale=scale, lap=lap_no,
+                         M_perp=learned.cmap.M_perp, V_perp=learned.cmap.V_perp, mpc_slip_mu=slip_mu,
+                         started=_started(state) | (start_now & fitted), failure_nodes=spared)
+    key = jax.random.fold_in(jax.random.PRNGKey(state.seed + lap_no), 0)
+    return Driven(new, record, planning_map(learned.cmap, g.explore), key)
+
+
+def replanned(driven: Driven, theta, cma: cmaes.CMAState, history):
+    """Step 3's result put in: (new LoopState, LapRecord) from ``replan``'s output."""
+    generations = driven.state.generations + cma.generation
+    return (driven.state._replace(theta=theta, cma=cma, generations=generations),
+            driven.record._replace(generations=generations, history=history))
+
+
+def step(problem: RacelineProblem, state: LoopState, friction: Grid):
+    """One lap of the closed loop: drive -> blame and map update -> warm CMA-ES -> polish.
+
+    Args:
+      problem: the RacelineProblem (with a lap budget, ``with_lap_budget``).
+      state: LoopState; friction: Grid of mu (the truth the planner never sees).
+
+    Returns:
+      (new LoopState, LapRecord). Pure; ``jax.vmap(step, (None, 0, 0))`` runs a batch.
+    """
+    driven = drive_and_learn(problem, state, friction)
+    return replanned(driven, *replan(problem, driven.state.theta, driven.state.cma, driven.plan,
+                                     driven.key))
 
 
 step_jit = cached_jit(step)
