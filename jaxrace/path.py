@@ -17,12 +17,9 @@ arrays (``jaxrace.reference`` calls them inside jitted code).
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import NamedTuple
 
 import numpy as np
-
-if TYPE_CHECKING:
-    from scipy.interpolate import CubicSpline
 
 # 6-point Gauss-Legendre nodes / weights on [-1, 1] for spline arc length
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(6)
@@ -77,7 +74,75 @@ def is_counter_clockwise(xy: np.ndarray) -> bool:
 # --------------------------------------------------------------------------- spline
 
 
-def periodic_spline(xy: np.ndarray) -> tuple[CubicSpline, np.ndarray, float]:
+class PeriodicCubic(NamedTuple):
+    """A periodic C2 cubic spline in piecewise-polynomial form (numpy).
+
+    Attributes:
+      knots: (N + 1,) increasing parameters, the last one period after the first.
+      coef: (4, N, D) the coefficients of each piece in powers of (u - knots[i]), highest
+        first (scipy's ``PPoly`` layout).
+    """
+
+    knots: np.ndarray
+    coef: np.ndarray
+
+    def __call__(self, u, nu: int = 0) -> np.ndarray:
+        """Points (or the ``nu``-th derivative, 0 <= nu <= 3) (..., D) at u (...,) (wrapped
+        into the period)."""
+        t = self.knots
+        u = np.asarray(u, dtype=np.float64)
+        x = t[0] + np.mod(u - t[0], t[-1] - t[0])
+        i = np.clip(np.searchsorted(t, x, side="right") - 1, 0, len(t) - 2)
+        dx = (x - t[i])[..., None]
+        c = self.coef[:, i]                        # (4, ..., D)
+        if nu == 0:
+            return ((c[0] * dx + c[1]) * dx + c[2]) * dx + c[3]
+        if nu == 1:
+            return (3.0 * c[0] * dx + 2.0 * c[1]) * dx + c[2]
+        if nu == 2:
+            return 6.0 * c[0] * dx + 2.0 * c[1]
+        if nu == 3:
+            return np.broadcast_to(6.0 * c[0], dx.shape[:-1] + c.shape[-1:]).copy()
+        raise ValueError(f"PeriodicCubic: derivative order must be 0..3, got {nu}")
+
+
+def periodic_cubic(t: np.ndarray, y: np.ndarray) -> PeriodicCubic:
+    """The periodic C2 cubic spline through (t[i], y[i]) (t (N + 1,) increasing, y (N + 1, D)
+    with y[N] == y[0]): what scipy's ``CubicSpline(t, y, bc_type="periodic")`` gives.
+
+    The second derivatives m solve the cyclic tridiagonal system
+    ``h[i-1] m[i-1] + 2 (h[i-1] + h[i]) m[i] + h[i] m[i+1] = 6 (slope[i] - slope[i-1])``
+    (indices mod N): a banded solve with the two corners by Sherman-Morrison.
+    """
+    from scipy.linalg import solve_banded
+
+    t = np.asarray(t, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    h = np.diff(t)
+    slope = np.diff(y, axis=0) / h[:, None]
+    n = len(h)
+    lower, diag, upper = np.roll(h, 1), 2.0 * (np.roll(h, 1) + h), h.copy()
+    rhs = 6.0 * (slope - np.roll(slope, 1, axis=0))
+    # A = B + w v^T with w = (gamma, 0, .., upper[n-1]), v = (1, 0, .., lower[0] / gamma)
+    gamma = -diag[0]
+    band = np.zeros((3, n))
+    band[0, 1:], band[1], band[2, :-1] = upper[:-1], diag, lower[1:]
+    band[1, 0] -= gamma
+    band[1, -1] -= upper[-1] * lower[0] / gamma
+    w = np.zeros(n)
+    w[0], w[-1] = gamma, upper[-1]
+    sol = solve_banded((1, 1), band, np.column_stack([rhs, w]))
+    m_b, z = sol[:, :-1], sol[:, -1]
+    v_dot = lambda a: a[0] + lower[0] / gamma * a[-1]  # noqa: E731
+    m = m_b - np.outer(z, v_dot(m_b)) / (1.0 + v_dot(z))
+    m_next = np.roll(m, -1, axis=0)
+    hh = h[:, None]
+    coef = np.stack([(m_next - m) / (6.0 * hh), 0.5 * m, slope - hh * (2.0 * m + m_next) / 6.0,
+                     y[:-1]])
+    return PeriodicCubic(t, coef)
+
+
+def periodic_spline(xy: np.ndarray) -> tuple[PeriodicCubic, np.ndarray, float]:
     """Periodic C2 cubic spline through a closed polyline, parametrised by chord length.
 
     Args:
@@ -87,11 +152,9 @@ def periodic_spline(xy: np.ndarray) -> tuple[CubicSpline, np.ndarray, float]:
       ``spline(u, k)`` the k-th derivative); s (N,) the knot of each point [m]; length the
       period = polygon perimeter [m] (``spline(length) == xy[0]``).
     """
-    from scipy.interpolate import CubicSpline
-
     xy = np.asarray(xy, dtype=np.float64)
     s, length = closed_arclength(xy)
-    return CubicSpline(np.append(s, length), np.vstack([xy, xy[:1]]), bc_type="periodic"), s, length
+    return periodic_cubic(np.append(s, length), np.vstack([xy, xy[:1]])), s, length
 
 
 def curvature(d1, d2):
@@ -124,7 +187,7 @@ def tangents_curvature(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return d1 / speed[:, None], curvature(d1, d2)
 
 
-def spline_arc_lengths(spline: CubicSpline, u: np.ndarray) -> np.ndarray:
+def spline_arc_lengths(spline: PeriodicCubic, u: np.ndarray) -> np.ndarray:
     """Arc length of a spline between consecutive parameters (6-point Gauss-Legendre).
 
     Args:

@@ -142,6 +142,7 @@ class CachedJit:
         else:
             self._name = (getattr(fun, "__module__", ""), getattr(fun, "__qualname__", repr(fun)), key)
         self._programs = {}      # key -> (compiled call, out_tree)
+        self._digests = {}       # (structure, statics, leaf types, environment) -> key
         functools.update_wrapper(self, fun)
 
     def __getattr__(self, name):
@@ -173,14 +174,27 @@ class CachedJit:
         statics = (tuple(args[i] for i in self._static), keywords)
         dynamic = tuple(a for i, a in enumerate(args) if i not in self._static)
         leaves, in_tree = jax.tree_util.tree_flatten(dynamic)
-        skeleton = jax.tree_util.tree_unflatten(in_tree, [_Placeholder(_leaf_type(x)) for x in leaves])
+        types = tuple(_leaf_type(x) for x in leaves)
         flags = tuple((f, str(getattr(jax.config, f, None))) for f in _TRACE_FLAGS)
-        h = hashlib.sha256()
-        for part in (_structure_bytes((self._name, statics, skeleton)), source_digest().encode(),
-                     _file_digest(self._fun).encode(),
-                     repr((_versions(), flags, jax.default_backend(), jax.device_count())).encode()):
-            h.update(part)
-        return h.hexdigest()[:32], leaves, in_tree, statics
+        env = (flags, jax.default_backend(), jax.device_count(), _file_digest(self._fun))
+        # pickling the static parts (a Track's arrays, the config) takes ~10 ms a call: the
+        # digest is remembered per structure (a Track compares by identity, its arrays are
+        # read-only; configs and specs by value)
+        try:
+            memo = (in_tree, statics, types, env)
+            digest = self._digests.get(memo)
+        except TypeError:     # an unhashable static part: key it afresh every call
+            memo = digest = None
+        if digest is None:
+            skeleton = jax.tree_util.tree_unflatten(in_tree, [_Placeholder(t) for t in types])
+            h = hashlib.sha256()
+            for part in (_structure_bytes((self._name, statics, skeleton)), source_digest().encode(),
+                         env[-1].encode(), repr((_versions(), *env[:-1])).encode()):
+                h.update(part)
+            digest = h.hexdigest()[:32]
+            if memo is not None:
+                self._digests[memo] = digest
+        return digest, leaves, in_tree, statics
 
     def _args(self, leaves, in_tree, statics) -> list:
         """The call's arguments from the flat leaves and the static arguments."""

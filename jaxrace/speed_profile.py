@@ -29,7 +29,6 @@ from __future__ import annotations
 from typing import Any, NamedTuple
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
 from jaxrace import path as _path
 from jaxrace.config import VehicleConfig as _V
@@ -143,7 +142,7 @@ def _check_closed_xy(xy, name="xy") -> np.ndarray:
     return xy
 
 
-def closed_spline(xy) -> tuple[CubicSpline, np.ndarray]:
+def closed_spline(xy) -> tuple[_path.PeriodicCubic, np.ndarray]:
     """Periodic cubic spline through a closed path, chord-length parameter
     (``jaxrace.path.periodic_spline``).
 
@@ -159,7 +158,7 @@ def closed_spline(xy) -> tuple[CubicSpline, np.ndarray]:
     return spline, np.append(s, length)
 
 
-def _spline_arc_lengths(spline: CubicSpline, u: np.ndarray) -> np.ndarray:
+def _spline_arc_lengths(spline: _path.PeriodicCubic, u: np.ndarray) -> np.ndarray:
     """(N,) arc length of the spline between consecutive knots (``jaxrace.path.spline_arc_lengths``)."""
     return _path.spline_arc_lengths(spline, u)
 

@@ -125,3 +125,23 @@ def test_smoothing_removes_rounding_noise_only():
     xy, u = ellipse(6.0, 3.5, 800)
     _, k = path.tangents_curvature(path.smooth_closed(np.round(xy, 4), 1e-4 / np.sqrt(12.0)))
     np.testing.assert_allclose(k, ellipse_curvature(6.0, 3.5, u), rtol=2e-3)
+
+
+@pytest.mark.parametrize("n", [3, 4, 9, 400])
+def test_periodic_cubic_equals_scipy_periodic_cubic_spline(n):
+    """``path.periodic_cubic`` (our banded solve) against scipy's periodic ``CubicSpline``:
+    points and derivatives 0..3 inside and outside the period (wrapped), any input shape."""
+    from scipy.interpolate import CubicSpline
+
+    rng = np.random.default_rng(n)
+    t = np.concatenate([[0.0], np.cumsum(rng.uniform(0.05, 2.0, n))]) + 3.0
+    y = rng.normal(size=(n + 1, 2))
+    y[-1] = y[0]
+    ref, ours = CubicSpline(t, y, bc_type="periodic"), path.periodic_cubic(t, y)
+    u = rng.uniform(t[0] - t[-1], 2 * t[-1], (50, 3))
+    for nu in range(4):
+        want = ref(u, nu)
+        np.testing.assert_allclose(ours(u, nu), want, rtol=0, atol=1e-12 * np.abs(want).max())
+    np.testing.assert_allclose(ours(t[-1]), y[0], atol=1e-13)
+    with pytest.raises(ValueError, match="derivative order"):
+        ours(u, 4)

@@ -102,6 +102,25 @@ def test_the_key_follows_statics_shapes_dtypes_and_static_pytree_fields(folder):
     np.testing.assert_array_equal(np.asarray(b), 3.0 * np.ones(3))
 
 
+def test_the_key_is_pickled_once_per_structure(folder, monkeypatch):
+    """A repeated call with the same structure reuses its key (no pickling of the static
+    parts again); a new static value, shape or x64 flag still gets its own key."""
+    pickled = []
+    real = program_cache._structure_bytes
+    monkeypatch.setattr(program_cache, "_structure_bytes", lambda obj: pickled.append(1) or real(obj))
+    g = cached_jit(scaled)
+    for _ in range(3):
+        g(Scaled(jnp.ones(3), 2.0))
+    assert len(pickled) == 1
+    g(Scaled(jnp.ones(3), 5.0))
+    g(Scaled(jnp.ones(4), 2.0))
+    assert len(pickled) == 3
+    digests = {g._key((Scaled(jnp.ones(3), 2.0),), ())[0]}
+    with jax.enable_x64(not jax.config.jax_enable_x64):
+        digests.add(g._key((Scaled(jnp.ones(3, jnp.float32), 2.0),), ())[0])
+    assert len(digests) == 2 and len(pickled) == 4
+
+
 def test_a_damaged_file_is_exported_again(folder):
     x = jnp.arange(5.0)
     cached_jit(poly, static_argnums=(1,))(x, 2)
