@@ -27,6 +27,7 @@ from jaxrace.loop.host import (AdaptResult, Lap, adapt, final_raceline, host_ste
                                state_arrays, state_from_arrays, summary, to_host, unbatch)
 from jaxrace.loop.lap_step import (LapRecord, Learned, LoopGains, LoopState, _observed_range,  # noqa: F401
                                    arc_length_of, batch_step, cap_to_friction, drive, init_state, learn,
-                                   loop_gains, planning_map, reference_of, replan, state_map,
+                                   loop_gains, planning_map, reference_of, state_map,
                                    step, step_jit)
+from jaxrace.loop.replan import ReplanPrograms, inline_programs, replan, replan_settings  # noqa: F401
 from jaxrace.loop.tyres import failure_nodes, floor_to_readings, start_at_friction  # noqa: F401

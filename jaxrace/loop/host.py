@@ -11,8 +11,8 @@ import numpy as np
 from jaxrace import cmaes
 from jaxrace.constraint_map import ConstraintMap
 from jaxrace.grid import Grid
-from jaxrace.loop.lap_step import (LapRecord, LoopState, drive_and_learn, init_state, replan_settings,
-                                   replanned, state_map)
+from jaxrace.loop.lap_step import LapRecord, LoopState, drive_and_learn, init_state, replanned, state_map
+from jaxrace.loop.replan import ReplanPrograms, replan
 from jaxrace.optimize import polish_compiled
 from jaxrace.problem import RacelineProblem
 from jaxrace.program_cache import cached_jit
@@ -65,7 +65,7 @@ _warm_start_jit = jax.jit(cmaes.warm_start)
 
 
 def host_step(problem: RacelineProblem, state: LoopState, friction: Grid):
-    """``step`` as three compiled programs: drive and learn, then the replan through the
+    """``step`` as three compiled programs: drive and learn, then ``replan`` through the
     static phase's own CMA-ES block (``cmaes.compiled_generations``, shared when
     ``adapt.generations_per_lap`` equals ``optimizer.block``) and its polish
     (``optimize.polish_compiled``).
@@ -76,17 +76,11 @@ def host_step(problem: RacelineProblem, state: LoopState, friction: Grid):
     Returns (new LoopState, LapRecord).
     """
     driven = _drive_and_learn_jit(problem, state, friction)
-    a = problem.config.adapt
-    theta = driven.state.theta
-    params, options = replan_settings(problem)
     generations = cmaes.compiled_generations(problem.cost_fn(), problem.dtype,
-                                             max(a.generations_per_lap, 1))
-    cma, (history, _) = generations(_warm_start_jit(driven.state.cma, theta), params, options,
-                                    driven.key, problem.objective_args(driven.plan))
-    best = jnp.where(cma.best_f < jnp.inf, cma.best_x, theta)
-    if a.polish_steps > 0:
-        best = polish_compiled(problem, best, driven.plan, a.polish_steps)
-    return replanned(driven, best, cma, history)
+                                             max(problem.config.adapt.generations_per_lap, 1))
+    programs = ReplanPrograms(_warm_start_jit, generations, polish_compiled)
+    return replanned(driven, *replan(problem, driven.state.theta, driven.state.cma, driven.plan,
+                                     driven.key, programs))
 
 
 def run(problem: RacelineProblem, state: LoopState, friction: Grid, laps: int,

@@ -10,9 +10,9 @@ from jaxrace import cmaes, feedback, nurbs, sim, timing
 from jaxrace.constraint_map import ConstraintMap, lateral_scale_at, scale_at, split_map
 from jaxrace.feedback import FeedbackParams
 from jaxrace.grid import Grid
+from jaxrace.loop.replan import replan
 from jaxrace.loop.tyres import (cap_to_friction, failure_nodes, floor_to_readings, next_slip_mu,
                                 slip_on, start_at_friction, tyre_readings)
-from jaxrace.optimize import polish_per_stage, polish_stages
 from jaxrace.problem import (RacelineProblem, feedback_params, map_limits, mpc_weights, plant_params,
                              sim_settings, slip_at, vehicle_params, wide_dtype)
 from jaxrace.program_cache import cached_jit
@@ -301,34 +301,6 @@ def _grip_errors(problem: RacelineProblem, cmap: ConstraintMap, lap: sim.LapResu
     m_planned = (jnp.ones_like(grip) if cmap.split
                  else (a_par_max / cmap.a_par_nominal.astype(dt))[lap.i_min])
     return feedback.grip_errors(grip, m_planned, a.grip_safety, a.grip_min_cut)
-
-
-def replan_settings(problem: RacelineProblem):
-    """(CMAParams, StopOptions) of the warm CMA-ES between laps."""
-    o, a = problem.config.optimizer, problem.config.adapt
-    n, lam = problem.spec.size, problem.popsize
-    params = cmaes.default_params(n, lam, elitist_x0=True)
-    options = cmaes.default_stop(n, lam, o.sigma0 * max(o.std_control, o.std_weight, o.std_knot),
-                                 max_generations=a.generations_per_lap, max_evaluations=None)
-    return params, options
-
-
-def replan(problem: RacelineProblem, theta, cma_state: cmaes.CMAState, plan: ConstraintMap, key):
-    """Warm CMA-ES (``adapt.generations_per_lap`` generations) then the polish on ``plan``.
-
-    Returns:
-      (theta (4n,), CMAState, history (G,) best cost per generation).
-    """
-    a = problem.config.adapt
-    params, options = replan_settings(problem)
-    state = cmaes.warm_start(cma_state, theta)
-    state, (history, _) = cmaes.run_generations(
-        problem.cost_fn(), state, params, options, key, problem.objective_args(plan),
-        length=max(a.generations_per_lap, 1), objective_dtype=problem.dtype)
-    best = jnp.where(state.best_f < jnp.inf, state.best_x, theta)
-    if a.polish_steps > 0:
-        best = polish_stages(problem, best, plan, polish_per_stage(a.polish_steps))
-    return best, state, history
 
 
 def _observed_range(cmap: ConstraintMap, V0: float):
