@@ -152,6 +152,8 @@ def _validate_vehicle_adapt(config: Config, source: str) -> None:
         raise ConfigError(f"{source}: [adapt] floor_spare must be in [0, 5] s, got {ad.floor_spare!r}")
     if ad.start_on not in ("first", "clean"):
         raise ConfigError(f"{source}: [adapt] start_on must be 'first' or 'clean', got {ad.start_on!r}")
+    if not 0.0 <= ad.warning_clearance <= 5.0:
+        raise ConfigError(f"{source}: [adapt] warning_clearance must be in [0, 5] m, got {ad.warning_clearance!r}")
     if not 0.0 <= ad.crash_cut <= 5.0:
         raise ConfigError(f"{source}: [adapt] crash_cut must be in [0, 5] s, got {ad.crash_cut!r}")
     if not 0.0 <= ad.friction_start <= 1.0:

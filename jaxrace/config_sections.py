@@ -213,6 +213,12 @@ class AdaptConfig:
         ``w_minus * e_hat``, saturating at e_max) or "grip" (``feedback.grip_errors``: the cell
         moves toward the grip the car executed in the last ``grip_window`` seconds before it
         failed, times ``1 - grip_safety``, and by at least ``grip_min_cut`` of M).
+      warning_clearance: a warning (``e_hat`` at or above ``e_th``, not the crash) where the
+        car's footprint was at least this far from every wall [m] is the tracker's, not the
+        grip's: its error is held just below ``e_th`` (0: off, the paper; every warning
+        lowers the map). On f1_aut at mu 1.1 about half the warnings come at 0.25 m from the
+        walls, on straights and fast bends at 8-10 m/s at under half the friction circle
+        (``feedback.open_space_warnings``).
     """
 
     laps: int = 10
@@ -254,6 +260,7 @@ class AdaptConfig:
     grip_window: float = 0.5
     grip_safety: float = 0.05
     grip_min_cut: float = 0.05
+    warning_clearance: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -298,3 +298,18 @@ def test_footprint_error_of_an_aligned_and_a_yawed_car():
         assert g == pytest.approx(expected, abs=1e-12)
     assert got[0] == pytest.approx(0.05) and got[1] == pytest.approx(0.08)
     assert got[2] == pytest.approx((lr + L / 2) * np.sin(0.16) + W / 2 * np.cos(0.16) - W / 2)
+
+
+def test_open_space_warnings_hold_only_the_warnings_far_from_the_walls():
+    """A warning (e_hat >= e_th) with at least ``open_clearance`` to the walls is held just
+    below e_th; one near a wall, an error below e_th and a kept sample (the crash) are not."""
+    e = jnp.array([0.05, 0.12, 0.12, 0.30, 0.10, 0.20])
+    clearance = jnp.array([0.40, 0.40, 0.05, 0.20, 0.30, 0.50])
+    keep = jnp.array([False, False, False, False, False, True])
+    out = np.asarray(fb.open_space_warnings(e, clearance, 0.1, 0.15, keep=keep))
+    below = 0.1 * (1 - 1e-6)
+    np.testing.assert_allclose(out, [0.05, below, 0.12, below, below, 0.20], rtol=1e-12)
+    assert np.all(out[[1, 3, 4]] < 0.1)
+    # held just below e_th, the margin form's error is a progressive step of about zero
+    m = np.asarray(fb.modulated_error(jnp.asarray(out), 0.1, 1.0, -2.0))
+    assert np.all(np.abs(m[[1, 3, 4]]) < 1e-6) and m[2] < 0 and m[5] < 0

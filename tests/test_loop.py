@@ -549,3 +549,37 @@ def test_failure_nodes_are_the_nodes_near_the_car_where_it_failed(setup):
     at = np.asarray(loop.failure_nodes(problem, cmap, lap(False, -1), jnp.asarray(failing), jnp.asarray(cg)))
     d = np.min(np.linalg.norm(nodes[:, :, None, :] - cg[failing][None, None], axis=-1), axis=-1)
     assert at[d <= r - 1e-9].all() and not at[d > r + 1e-9].any() and at.sum() > 2
+
+
+def test_executed_clearance_on_a_ring_is_the_footprint_distance_to_the_circles():
+    """``loop.executed_clearance`` (the footprint against the track's sdf) of poses in a ring
+    of walls at radii 2.2 and 3.8 m equals the analytic distance of the footprint's points
+    to the two circles (to the sdf grid's interpolation error)."""
+    from jaxrace import sim
+    from jaxrace.loop.lap_step import executed_clearance
+    from jaxrace.plant import footprint_points
+
+    th = np.arange(240) / 240 * 2 * np.pi
+    track = Track.from_arrays(np.c_[3.0 * np.cos(th), 3.0 * np.sin(th)], np.full(240, 0.8),
+                              np.full(240, 0.8), name="ring")
+    config = loop_config(load(None, SMALL))
+    problem = RacelineProblem.create(config, track)
+    rng = np.random.default_rng(3)
+    phi, r, yaw = rng.uniform(0, 2 * np.pi, 40), rng.uniform(2.6, 3.4, 40), rng.uniform(-0.3, 0.3, 40)
+    heading = phi + np.pi / 2 + yaw
+    states = np.c_[r * np.cos(phi), r * np.sin(phi), heading, np.zeros(40), np.full(40, 3.0)]
+    zeros = jnp.zeros(40)
+    lap = sim.LapResult(t=zeros, states=jnp.asarray(states), inputs=jnp.zeros((40, 2)), e_hat=zeros,
+                        i_min=jnp.zeros(40, jnp.int32), valid=jnp.ones(40, bool),
+                        lap_completed=jnp.asarray(True), lap_time=jnp.asarray(1.0),
+                        crashed=jnp.asarray(False), crash_index=jnp.asarray(-1), spun=jnp.asarray(False))
+    got = np.asarray(executed_clearance(problem, lap, jnp.float64))
+    pp = loop.lap_step.plant_params(config)
+    want = []
+    for (x, y, h) in states[:, :3]:
+        cog = np.array([x, y]) + config.sim.lr * np.array([np.cos(h), np.sin(h)])
+        pts = np.asarray(footprint_points(jnp.array([cog[0], cog[1], 0, 0, h, 0, 0]), pp))
+        rad = np.linalg.norm(pts, axis=1)
+        want.append(min(np.min(rad - 2.2), np.min(3.8 - rad)))
+    np.testing.assert_allclose(got, want, atol=0.01)
+    assert np.ptp(want) > 0.3                   # the poses span near-wall and open space

@@ -13,6 +13,7 @@ from jaxrace.grid import Grid
 from jaxrace.loop.replan import replan
 from jaxrace.loop.tyres import (cap_to_friction, failure_nodes, floor_to_readings, next_slip_mu,
                                 slip_on, start_at_friction, tyre_readings)
+from jaxrace.plant import footprint_clearance
 from jaxrace.problem import (RacelineProblem, feedback_params, map_limits, mpc_weights, plant_params,
                              sim_settings, slip_at, vehicle_params, wide_dtype)
 from jaxrace.program_cache import cached_jit
@@ -204,6 +205,20 @@ def arc_length_of(problem: RacelineProblem, xy) -> jnp.ndarray:
     return jnp.asarray(g.centerline_s, xy.dtype)[idx]
 
 
+def executed_clearance(problem: RacelineProblem, lap: sim.LapResult, dtype) -> jnp.ndarray:
+    """(J,) smallest distance [m] of the car's footprint to the walls at each executed
+    sample (``plant.footprint_clearance`` of the pose; the rear-axle states of ``lap``)."""
+    pp, lr = plant_params(problem.config), problem.config.sim.lr
+    sdf = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), problem.sdf)
+
+    def one(s5):
+        cog = s5[:2] + lr * jnp.stack([jnp.cos(s5[2]), jnp.sin(s5[2])])
+        zero = jnp.zeros((), dtype)
+        return footprint_clearance(jnp.stack([cog[0], cog[1], zero, zero, s5[2], zero, zero]), sdf, pp)
+
+    return jax.vmap(one)(jnp.asarray(lap.states, dtype))
+
+
 class Learned(NamedTuple):
     """Result of ``learn``: the new map, cells touched, whether the lap failed anywhere, and
     ``failing`` (J,) bool: the valid samples with a conservative (negative) error."""
@@ -237,6 +252,10 @@ def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: si
         s = problem.config.sim
         e_hat = feedback.footprint_error(jnp.asarray(lap.states, dt), e_hat, ref.xy, ref.heading,
                                          lap.i_min, s.lr, s.length, s.width)
+    if a.warning_clearance > 0:   # a warning in open space is the tracker's, not the grip's
+        crash_sample = lap.crashed & (jnp.arange(e_hat.shape[0]) == jnp.sum(lap.valid) - 1)
+        e_hat = feedback.open_space_warnings(e_hat, executed_clearance(problem, lap, dt), fb.e_th,
+                                             a.warning_clearance, keep=crash_sample)
     blamed = feedback.blame(ref.a_par, e_hat, lap.i_min, lap.valid, fb,
                             max_region, crashed=lap.crashed, form=a.error_form,
                             utilisation=util if a.gate_by_utilisation else None,
