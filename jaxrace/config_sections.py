@@ -215,10 +215,13 @@ class AdaptConfig:
         failed, times ``1 - grip_safety``, and by at least ``grip_min_cut`` of M).
       warning_clearance: a warning (``e_hat`` at or above ``e_th``, not the crash) where the
         car's footprint was at least this far from every wall [m] is the tracker's, not the
-        grip's: its error is held just below ``e_th`` (0: off, the paper; every warning
-        lowers the map). On f1_aut at mu 1.1 about half the warnings come at 0.25 m from the
-        walls, on straights and fast bends at 8-10 m/s at under half the friction circle
-        (``feedback.open_space_warnings``).
+        grip's: its error is held just below ``e_th`` (``feedback.open_space_warnings``; 0:
+        off, the paper, where every warning lowers the map). On f1_aut at mu 1.1 about half
+        the warnings come at 0.25 m from the walls, on straights and fast bends at 8-10 m/s
+        at under half the friction circle. 0.15 m (the planned line keeps 0.145 m): the five
+        maps x four scenarios x 2 seeds, 0.9-2.0 points closer to the OCP on f1_aut and wall1
+        at high and medium grip, 0.1-14 points with the two patches, 47 crashes in 600 laps
+        against 48 (benchmarks/README.md).
     """
 
     laps: int = 10
@@ -260,7 +263,7 @@ class AdaptConfig:
     grip_window: float = 0.5
     grip_safety: float = 0.05
     grip_min_cut: float = 0.05
-    warning_clearance: float = 0.0
+    warning_clearance: float = 0.15
 
 
 @dataclass(frozen=True)
