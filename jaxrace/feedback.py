@@ -154,6 +154,12 @@ def modulated_error(e_hat, e_th, w_plus, w_minus, form: str = "margin", e_max=ma
     return jnp.where(e_hat < e_th, below, w_minus * jnp.minimum(e_hat, e_max))
 
 
+def crash_sample(valid, crashed):
+    """(J,) bool: the lap's last valid sample if the lap ended in a crash (``valid`` (J,) a
+    prefix of the samples), else all False."""
+    return jnp.logical_and(crashed, jnp.arange(valid.shape[0]) == (jnp.sum(valid) - 1))
+
+
 def blame(ref_a_par, e_hat, i_min, valid, params: FeedbackParams, max_region: int,
           crashed=False, form: str = "margin", utilisation=None, conservative=None):
     """Attribute the executed lap's errors to reference samples through blame regions.
@@ -184,9 +190,7 @@ def blame(ref_a_par, e_hat, i_min, valid, params: FeedbackParams, max_region: in
     k = ref_a_par.shape[0]
     i_min = jnp.asarray(i_min, jnp.int32)
     i_tr = transition_indices(acceleration_sign_changes(ref_a_par), i_min)
-    last_valid = jnp.arange(e_hat.shape[0]) == (jnp.sum(valid) - 1)
-    e_eff = jnp.where(jnp.logical_and(crashed, last_valid),
-                      jnp.maximum(e_hat, params.e_th), e_hat)
+    e_eff = jnp.where(crash_sample(valid, crashed), jnp.maximum(e_hat, params.e_th), e_hat)
     e = modulated_error(e_eff, params.e_th, params.w_plus, params.w_minus, form, params.e_max)
     if conservative is not None:
         e = jnp.where(e_eff >= params.e_th, jnp.minimum(conservative, 0.0), e)

@@ -388,7 +388,7 @@ def polish_compiled(problem: RacelineProblem, theta, cmap: ConstraintMap, steps:
     """``polish_stages`` of ``steps`` Adam steps in all as one compiled program per layout,
     whatever ``steps`` and the problem's lap budget (the static polish and the closed loop's
     replan between laps share it). ``theta`` (4n,) a JAX array; returns one."""
-    per_stage = jnp.asarray(max(int(steps) // len(schedule), 1), jnp.int32)
+    per_stage = jnp.asarray(polish_per_stage(steps, schedule), jnp.int32)
     # polish_stages casts the map to theta's dtype: cast here, and one program serves a map
     # of either dtype
     cmap = jax.tree_util.tree_map(lambda a: jnp.asarray(a, theta.dtype), cmap)
@@ -396,9 +396,9 @@ def polish_compiled(problem: RacelineProblem, theta, cmap: ConstraintMap, steps:
                        tuple(tuple(float(v) for v in st) for st in schedule))
 
 
-def polish_per_stage(steps: int) -> int:
-    """Adam steps per stage for a total of ``steps``."""
-    return max(int(steps) // len(POLISH_SCHEDULE), 1)
+def polish_per_stage(steps: int, schedule=POLISH_SCHEDULE) -> int:
+    """Adam steps per stage of ``schedule`` for a total of ``steps``."""
+    return max(int(steps) // len(schedule), 1)
 
 
 def polish(problem: RacelineProblem, theta, cmap: ConstraintMap | None = None,

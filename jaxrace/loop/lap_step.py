@@ -253,9 +253,9 @@ def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: si
         e_hat = feedback.footprint_error(jnp.asarray(lap.states, dt), e_hat, ref.xy, ref.heading,
                                          lap.i_min, s.lr, s.length, s.width)
     if a.warning_clearance > 0:   # a warning in open space is the tracker's, not the grip's
-        crash_sample = lap.crashed & (jnp.arange(e_hat.shape[0]) == jnp.sum(lap.valid) - 1)
         e_hat = feedback.open_space_warnings(e_hat, executed_clearance(problem, lap, dt), fb.e_th,
-                                             a.warning_clearance, keep=crash_sample)
+                                             a.warning_clearance,
+                                             keep=feedback.crash_sample(lap.valid, lap.crashed))
     blamed = feedback.blame(ref.a_par, e_hat, lap.i_min, lap.valid, fb,
                             max_region, crashed=lap.crashed, form=a.error_form,
                             utilisation=util if a.gate_by_utilisation else None,
