@@ -48,6 +48,8 @@ _NONNEGATIVE = {
 }
 #: Plants the simulator offers (``[sim] plant``).
 PLANTS = ("st_pacejka", "st", "kinematic")
+#: Where the MPC's horizon starts on the reference (``[sim] reference_clock``).
+CLOCKS = ("time", "progress")
 #: Largest sizes a run accepts: beyond them memory or time would explode before any output.
 MAX_CONTROL_POINTS = 2000
 MAX_SAMPLES = 200_000
@@ -187,6 +189,9 @@ def _validate_sim(config: Config, source: str) -> None:
     if not sim.lr < config.vehicle.wheelbase:
         raise ConfigError(f"{source}: [sim] lr must be below [vehicle] wheelbase "
                           f"{config.vehicle.wheelbase}, got {sim.lr}")
+    if sim.reference_clock not in CLOCKS:
+        raise ConfigError(f"{source}: [sim] reference_clock must be one of "
+                          f"{', '.join(map(repr, CLOCKS))}, got {sim.reference_clock!r}")
     if not sim.tyre_E <= 1.0:
         raise ConfigError(f"{source}: [sim] tyre_E must be <= 1 (the Magic Formula), got {sim.tyre_E}")
     for key in ("disturbance_gain", "disturbance_lateral", "disturbance_yaw", "mpc_slip_heading"):

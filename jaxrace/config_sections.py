@@ -318,6 +318,10 @@ class SimConfig:
         gains nothing then, benchmarks/README.md). delay_compensation: the MPC plans from
         the seen state predicted over the inputs still in the delay line
         (``jaxrace.sim.SimSettings.compensate``).
+      reference_clock: where along the reference the MPC's horizon starts: "time" (the
+        paper's ``q_ref(t)`` at the lap's clock) or "progress" (at the reference's time of the
+        car's closest point, ``jaxrace.sim.reference_time``): a car that fell behind its plan
+        (a slide, a slow exit) is then not chased after it with the grip it just lost.
       noise_pos [m], noise_heading [rad], noise_steer [rad], noise_speed [m/s]: standard
         deviations of the Gaussian noise on what the controller sees (0: exact; a real
         car: about 0.02 m, 1 deg = 0.01745 rad, 0, 0.05 m/s; at those levels the MPC, which
@@ -365,6 +369,7 @@ class SimConfig:
     max_beta: float = 0.8
     delay_steps: int = 0
     delay_compensation: bool = True
+    reference_clock: str = "time"
     noise_pos: float = 0.0
     noise_heading: float = 0.0
     noise_steer: float = 0.0

@@ -144,7 +144,7 @@ def sim_settings(config: Config, n_steps: int) -> SimSettings:
     noise = max(s.noise_pos, s.noise_heading, s.noise_steer, s.noise_speed) > 0
     return SimSettings(dt=s.dt, substeps=s.substeps, n_steps=int(n_steps), mpc=mpc_config(config),
                        plant=s.plant, delay=int(s.delay_steps), noise=bool(noise),
-                       compensate=bool(s.delay_compensation))
+                       compensate=bool(s.delay_compensation), clock=s.reference_clock)
 
 
 def lap_steps(config: Config, lap_time: float) -> int:

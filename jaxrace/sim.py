@@ -69,6 +69,9 @@ class SimSettings(NamedTuple):
         controller does about a known actuation delay. Without it one 50 ms step of delay
         makes the kinematic MPC lose the ST car within 2 s (hairpin at 40 % of the grip:
         4 of 4 laps crash, 0 of 4 with it or without delay).
+      clock: the time at which the MPC reads the reference (``reference_time``): "time"
+        (the lap's clock, the paper's ``q_ref(t)``) or "progress" (the reference's time at
+        the car's closest point).
     """
 
     dt: float = _S.dt
@@ -80,6 +83,7 @@ class SimSettings(NamedTuple):
     delay: int = 0
     noise: bool = False
     compensate: bool = _S.delay_compensation
+    clock: str = _S.reference_clock
 
 
 class LapResult(NamedTuple):
@@ -198,6 +202,18 @@ def _measure(lap: _Lap, n, ref: Reference, config: SimSettings, pp=None):
     return lap, (e_hat, i_min, ~ended)
 
 
+def reference_time(lap: _Lap, n, ref: Reference, config: SimSettings):
+    """The time [s] at which the MPC reads the reference at controller sample n: the lap's
+    clock ``n dt_c`` ("time") or, with ``config.clock = "progress"``, the reference's time at
+    the car's closest point, ``P T / K`` (P: the lap's progress in samples, which are
+    uniform in time). Why: on the clock a car that fell behind its plan is chased after it
+    (the position cost pulls it forward), so a car that slid on a patch of low grip
+    accelerates hardest where the grip is lowest."""
+    if config.clock == "time":
+        return n * (config.dt * config.substeps)
+    return lap.progress * (ref.T / ref.xy.shape[0])
+
+
 def _advance(lap: _Lap, n, u, friction: Grid, sdf: Grid, vehicle: VehicleParams, config: SimSettings,
              pp=None):
     """Hold u over ``substeps`` RK4 steps of the plant; flag a crash (and a spin); freeze
@@ -283,10 +299,11 @@ def simulate(ref: Reference, friction: Grid, sdf: Grid, x0, vehicle: VehiclePara
         lap, (e_hat, i_min, valid) = _measure(lap, n, ref, config, pp)
         x = _observed(lap.x, config, pp)
         seen = dyn.noisy_observation(x, jax.random.fold_in(key, n), pp) if config.noise else x
+        t_now = reference_time(lap, n, ref, config)
         if config.delay > 0 and config.compensate:
-            x_mpc, t_mpc = _predict_over_delay(seen, line, vehicle, dt_c), (n + line.steps) * dt_c
+            x_mpc, t_mpc = _predict_over_delay(seen, line, vehicle, dt_c), t_now + line.steps * dt_c
         else:
-            x_mpc, t_mpc = seen, n * dt_c
+            x_mpc, t_mpc = seen, t_now
         u, mpc_new, _ = mpc_step(mpc, x_mpc, ref, t_mpc, weights, vehicle, config.mpc, dt_c)
         mpc = jax.tree.map(lambda new, old: jnp.where(lap.ended, old, new), mpc_new, mpc)
         if config.delay > 0:
@@ -362,7 +379,6 @@ def simulate_host(policy, ref: Reference, friction: Grid, sdf: Grid, x0,
         raise ValueError("simulate_host: drives the kinematic plant without delay or noise only")
     measure, advance = _measure_jit, _advance_jit
     dtype = ref.xy.dtype
-    dt_c = config.dt * config.substeps
     lap = _lap_init(ref, jnp.asarray(x0, dtype))
     ref_np = Reference(*[np.asarray(a) for a in ref])
     xs, us, es, ims, vs = [], [], [], [], []
@@ -373,7 +389,8 @@ def simulate_host(policy, ref: Reference, friction: Grid, sdf: Grid, x0,
         if bool(lap.ended) and stop_early:
             u = u_prev
         else:
-            u = np.asarray(policy(x, ref_np, n * dt_c, u_prev), float)
+            u = np.asarray(policy(x, ref_np, float(reference_time(lap, n, ref, config)), u_prev),
+                           float)
         xs.append(x)
         us.append(u)
         es.append(float(e_hat))

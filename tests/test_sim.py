@@ -192,3 +192,48 @@ def test_delay_compensation_recovers_the_undelayed_tracking_on_the_kinematic_pla
     late, e2 = lap(1, False)
     assert not bool(comp.crashed) and e1 < 2.0 * e0 + 0.005
     assert bool(late.crashed) or e2 > 10.0 * e1
+
+
+def test_progress_clock_reads_the_reference_at_the_cars_closest_point(setup):
+    """``reference_time``: the lap's clock n dt_c ("time"); on "progress" the reference's own
+    time at the car's foot point, t_k = k T / K for a car standing on sample k (the samples
+    are uniform in time), whatever the lap's clock says."""
+    from jaxrace import sim
+
+    ref = setup["ref"]
+    K, T = ref.xy.shape[0], float(ref.T)
+    for k in (0, 137, 512, 901):
+        pos = jnp.asarray(ref.xy[k])
+        lap = sim._lap_init(ref, jnp.concatenate([pos, jnp.zeros(3)]))
+        lap, _ = sim._measure(lap, 40, ref, CFG)
+        assert float(sim.reference_time(lap, 40, ref, CFG)) == pytest.approx(40 * 0.05)
+        t = float(sim.reference_time(lap, 40, ref, CFG._replace(clock="progress")))
+        expected = (k if k < K / 2 else k - K) * T / K      # the progress unwraps from the start
+        assert t == pytest.approx(expected, abs=1e-6 * T)
+
+
+def test_a_car_behind_its_plan_is_chased_on_the_clock_not_on_progress(setup):
+    """A car that starts at 40 % of the reference speed falls behind its plan in the first
+    second. On the lap's clock the MPC makes up the lost time: the car drives faster than the
+    reference's speed where it is (measured: by 1.14 m/s) until it is back on schedule. On
+    progress it converges to that speed from below (at most 0.064 m/s above it) and keeps its
+    deficit (0.088 s) for the rest of the lap."""
+    s = setup
+    ref, fr = s["ref"], s["field"](None)
+    K, T = ref.xy.shape[0], float(ref.T)
+    x0 = np.asarray(s["x0"]).copy()
+    x0[4] *= 0.4
+
+    def lap(clock):
+        out = jax.tree.map(np.asarray, simulate_jit(ref, fr, s["sdf"], jnp.asarray(x0),
+                                                    config=CFG._replace(clock=clock)))
+        assert bool(out.lap_completed) and not bool(out.crashed)
+        v = out.valid
+        excess = float(np.max((out.states[:, 4] - np.asarray(ref.speed)[out.i_min])[v]))
+        behind = (out.t - out.i_min * T / K)[v & (out.t > 3.0)]     # [s] behind the plan
+        return excess, behind
+
+    excess, behind = lap("time")
+    assert excess > 0.5 and np.max(np.abs(behind)) < 0.02
+    excess, behind = lap("progress")
+    assert excess < 0.1 and np.min(behind) > 0.05
