@@ -129,6 +129,9 @@ def _validate_optimizer(opt: OptimizerConfig, source: str) -> None:
 
 def _validate_vehicle_adapt(config: Config, source: str) -> None:
     """[vehicle] and [adapt]: choices and the ranges the feedback needs."""
+    if not 0.0 <= config.vehicle.steer_reserve < config.vehicle.delta_max:
+        raise ConfigError(f"{source}: [vehicle] steer_reserve must be in [0, delta_max) rad, "
+                          f"got {config.vehicle.steer_reserve}")
     if config.vehicle.delta_max >= math.pi / 2:
         raise ConfigError(f"{source}: [vehicle] delta_max must be below pi/2 rad, got {config.vehicle.delta_max}")
     if config.vehicle.limits not in ("box", "ellipse"):
@@ -154,6 +157,11 @@ def _validate_vehicle_adapt(config: Config, source: str) -> None:
         raise ConfigError(f"{source}: [adapt] floor_spare must be in [0, 5] s, got {ad.floor_spare!r}")
     if ad.start_on not in ("first", "clean"):
         raise ConfigError(f"{source}: [adapt] start_on must be 'first' or 'clean', got {ad.start_on!r}")
+    if not 0.0 <= ad.steer_reserve < config.vehicle.delta_max:
+        raise ConfigError(f"{source}: [adapt] steer_reserve must be in [0, [vehicle] delta_max) "
+                          f"rad, got {ad.steer_reserve}")
+    if not 0.0 <= ad.patch_radius <= 10.0:
+        raise ConfigError(f"{source}: [adapt] patch_radius must be in [0, 10] m, got {ad.patch_radius!r}")
     if not 0.0 <= ad.warning_clearance <= 5.0:
         raise ConfigError(f"{source}: [adapt] warning_clearance must be in [0, 5] m, got {ad.warning_clearance!r}")
     if not 0.0 <= ad.crash_cut <= 5.0:

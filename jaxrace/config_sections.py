@@ -21,7 +21,13 @@ class VehicleConfig:
       a_par: nominal longitudinal acceleration limit [m/s^2] (scaled by the map M).
       a_perp: nominal lateral acceleration limit [m/s^2] (scaled by the map M).
       wheelbase: L = lf + lr [m].
-      delta_max: steering limit [rad]; kappa_max = tan(delta_max) / L.
+      delta_max: steering limit [rad]; kappa_max = tan(delta_max - steer_reserve) / L.
+      steer_reserve: steering angle [rad] the planned curvature leaves to the tracker (0:
+        the kinematic limit). A car with tyres needs more than ``atan(L kappa)``: at the grip
+        limit the linear tyres' slip adds ``1/C_Sf - 1/C_Sr`` = 0.029 rad (f1tenth_gym's
+        car), and a car that slid wide needs more to come back. With two 0.22 patches on
+        JFR_racingv5 every crash from lap 2 on came at full lock in a 0.75-0.9 m hairpin
+        planned at 99 % of the kinematic limit.
       margin: required clearance of the car's centre from the walls [m]
         (half the car width plus a safety distance).
       limits: "box" (the paper: |a_par| <= a_par and |a_perp| <= a_perp at once) or
@@ -33,12 +39,18 @@ class VehicleConfig:
     a_perp: float = 7.0
     wheelbase: float = 0.3302
     delta_max: float = 0.4189
+    steer_reserve: float = 0.0
     margin: float = 0.3
     limits: str = "box"
 
     @property
     def kappa_max(self) -> float:
-        """Largest path curvature the steering allows [1/m]."""
+        """Largest path curvature the planner may use [1/m] (the steering less its reserve)."""
+        return math.tan(self.delta_max - self.steer_reserve) / self.wheelbase
+
+    @property
+    def kappa_steer(self) -> float:
+        """Largest path curvature the steering allows [1/m] (no reserve: the car's limit)."""
         return math.tan(self.delta_max) / self.wheelbase
 
     @property
@@ -181,6 +193,11 @@ class AdaptConfig:
         the MPC's model the true friction at each horizon stage as well (an oracle test,
         2026-12-17) made every lap crash on four of five maps: the patches' crashes are not
         the MPC's model.
+      patch_radius: the reach [m] of ``local_friction``'s cap around a reading of a patch
+        (0: ``radius``). The readings find a patch where the car drove through it; the
+        rest of it, a line a metre further out, is still at the map it had, and the next
+        lap's line may go there (Operngasse_9, two patches: lap 3 crashed at the exit of a
+        hairpin 1 m beyond lap 2's readings, at M 0.6 where the patch holds 0.31).
       read_floor: after a lap whose tyre readings found a patch (a rolling reading below
         ``local_friction`` of the fit), every map node near its readings is at least this share
         of the friction circle they read there (``cap_share`` of it), but for the nodes near a
@@ -222,6 +239,12 @@ class AdaptConfig:
         maps x four scenarios x 2 seeds, 0.9-2.0 points closer to the OCP on f1_aut and wall1
         at high and medium grip, 0.1-14 points with the two patches, 47 crashes in 600 laps
         against 48 (benchmarks/README.md).
+      steer_reserve: the closed loop plans with this ``vehicle.steer_reserve`` [rad]
+        (``problem.loop_config``; the static optimiser keeps the vehicle's, 0 by default).
+        The MPC's car has tyres: at the grip limit it needs 0.029 rad more steering than
+        ``atan(L kappa)``, and one that slid wide needs more to come back. With two 0.22
+        patches on JFR_racingv5 every crash from lap 2 on came at full lock in a
+        0.75-0.9 m hairpin planned at 99 % of the kinematic limit.
     """
 
     laps: int = 10
@@ -253,6 +276,7 @@ class AdaptConfig:
     cap_share: float = 1.0
     par_share: float = 1.0
     local_friction: float = 0.7
+    patch_radius: float = 0.0
     read_floor: float = 0.8
     floor_spare: float = 0.5
     friction_start: float = 0.8
@@ -264,6 +288,7 @@ class AdaptConfig:
     grip_safety: float = 0.05
     grip_min_cut: float = 0.05
     warning_clearance: float = 0.15
+    steer_reserve: float = 0.0
 
 
 @dataclass(frozen=True)

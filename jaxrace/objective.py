@@ -72,9 +72,12 @@ class ObjectiveParams(NamedTuple):
 
     @classmethod
     def from_config(cls, config) -> "ObjectiveParams":
-        """Params from a ``jaxrace.config.Config`` (vehicle limits, optimizer weights)."""
+        """Params from a ``jaxrace.config.Config`` (vehicle limits, optimizer weights;
+        ``kappa_max`` is ``VehicleConfig.kappa_max``, the steering less ``steer_reserve``)."""
         v, o = config.vehicle, config.optimizer
-        return cls.create(v_max=v.v_max, wheelbase=v.wheelbase, delta_max=v.delta_max,
+        # the planner's steering: the car's limit less the reserve left to the tracker
+        return cls.create(v_max=v.v_max, wheelbase=v.wheelbase,
+                          delta_max=v.delta_max - v.steer_reserve,
                           margin=v.margin, lambda_dist=o.lambda_dist, lambda_curv=o.lambda_curv)
 
 

@@ -44,9 +44,8 @@ from jaxrace.speed_profile import Limits  # noqa: E402
 #: The optimiser plans with ``margin + MARGIN_BUFFER`` [m]: between its samples the curve
 #: may bulge a few millimetres further out, and the dense check must still pass.
 MARGIN_BUFFER = 0.005
-#: ... and with ``kappa_max * (1 - CURVATURE_BUFFER)``: the curvature peak between samples
-#: in a tight hairpin exceeds the sampled one by a few tenths of a percent (JFR_racingv5:
-#: 1.352 against a limit of 1.348 1/m without it).
+#: ... and ``kappa_max * (1 - CURVATURE_BUFFER)``: a hairpin's curvature peaks between samples
+#: (JFR_racingv5: 1.352 against 1.348 1/m without it; ``optimize.polish_within_curvature``).
 CURVATURE_BUFFER = 0.005
 
 
@@ -156,13 +155,16 @@ def lap_steps(config: Config, lap_time: float) -> int:
 
 
 def loop_config(config: Config) -> Config:
-    """The config the closed loop plans with: ``vehicle.limits`` set from ``adapt.limits``
-    (unless that is "vehicle"), and ``optimizer.nlp_refine`` above 1 set to 0: the loop's
-    CMA-ES continues from the static raceline at the spec's dimension, which a refined curve
-    (more control points) would not have."""
-    o = config.optimizer
+    """The config the closed loop plans with: ``vehicle.limits`` from ``adapt.limits`` (unless
+    that is "vehicle"), ``vehicle.steer_reserve`` from ``adapt.steer_reserve``, and
+    ``optimizer.nlp_refine`` above 1 set to 0: the loop's CMA-ES continues from the static
+    raceline at the spec's dimension, which a refined curve would not have."""
+    o, reserve = config.optimizer, config.adapt.steer_reserve
     if o.nlp_refine > 1:
         config = dataclasses.replace(config, optimizer=dataclasses.replace(o, nlp_refine=0))
+    if config.vehicle.steer_reserve != reserve:
+        config = dataclasses.replace(config, vehicle=dataclasses.replace(config.vehicle,
+                                                                         steer_reserve=reserve))
     lim = config.adapt.limits
     if lim == "vehicle" or lim == config.vehicle.limits:
         return config

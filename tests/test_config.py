@@ -10,7 +10,14 @@ def test_defaults_and_kappa_max():
     c = cfg.Config()
     # kappa_max = tan(delta_max) / L with the F1TENTH figures of NOTES.md section 3
     assert c.vehicle.kappa_max == pytest.approx(math.tan(0.4189) / 0.3302, rel=1e-12)
+    assert c.vehicle.kappa_steer == c.vehicle.kappa_max
     assert cfg.validate(c) is c
+    # a steering reserve lowers the planner's curvature, not the car's own limit
+    r = cfg.load(None, {"vehicle": {"steer_reserve": 0.03}})
+    assert r.vehicle.kappa_max == pytest.approx(math.tan(0.4189 - 0.03) / 0.3302, rel=1e-12)
+    assert r.vehicle.kappa_steer == c.vehicle.kappa_max
+    with pytest.raises(cfg.ConfigError, match=r"\[vehicle\] steer_reserve must be in \[0, delta_max\)"):
+        cfg.load(None, {"vehicle": {"steer_reserve": 0.5}})
 
 
 def test_toml_round_trip(tmp_path):

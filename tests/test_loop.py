@@ -182,11 +182,18 @@ def test_wheelbase_changes_the_simulated_car(setup):
 
 
 def test_loop_config_sets_the_limit_model():
-    """adapt.limits (default ellipse) decides the closed loop's limits."""
+    """adapt.limits (default ellipse) decides the closed loop's limits, adapt.steer_reserve
+    its steering reserve (the car's own limit, kappa_steer, stays)."""
     cfg = load(None, SMALL)
     assert cfg.vehicle.limits == "box" and cfg.adapt.limits == "ellipse"
     assert loop_config(cfg).vehicle.combined
-    keep = load(None, {"adapt": {"limits": "vehicle"}, "optimizer": {"nlp_refine": 0}})
+    reserved = load(None, {"adapt": {"steer_reserve": 0.03}})
+    assert reserved.vehicle.steer_reserve == 0.0
+    planned = loop_config(reserved).vehicle
+    assert planned.steer_reserve == 0.03
+    assert planned.kappa_max < reserved.vehicle.kappa_max == planned.kappa_steer
+    keep = load(None, {"adapt": {"limits": "vehicle", "steer_reserve": 0.0},
+                       "optimizer": {"nlp_refine": 0}})
     assert loop_config(keep) is keep
     # the IPOPT polish's refinement would change the loop's NURBS dimension: turned off
     assert loop_config(load(None, {"adapt": {"limits": "vehicle"}})).optimizer.nlp_refine == 0
@@ -413,16 +420,17 @@ def test_friction_start_raises_the_unlowered_cells_to_a_share_of_the_circle(setu
         np.testing.assert_array_equal(np.asarray(started_08.M_perp), np.asarray(started.M_perp))
 
 
-def test_local_friction_caps_the_nodes_near_a_patch_only(setup):
+@pytest.mark.parametrize("patch_radius", [0.0, 1.2])
+def test_local_friction_caps_the_nodes_near_a_patch_only(setup, patch_radius):
     """``adapt.local_friction``: samples whose rolling tyre reading is below that fraction of
-    the lap's mu lower the nodes within ``radius`` of their CoG to their own circle; a node
-    farther than ``radius`` from every such sample keeps the global cap; above the fraction
-    (or with the option off) the readings change nothing. Checked node by node against the
-    distances computed here."""
+    the lap's mu lower the nodes within ``patch_radius`` (0: ``radius``) of their CoG to their
+    own circle; a node farther than that from every such sample keeps the global cap; above
+    the fraction (or with the option off) the readings change nothing. Checked node by node
+    against the distances computed here."""
     from jaxrace.tyre_identification import LOCAL_WINDOW, TyreReadings
     track, config, problem, state = setup
-    cfg = dataclasses.replace(config, adapt=dataclasses.replace(config.adapt, friction_cap=True,
-                                                                local_friction=0.7))
+    cfg = dataclasses.replace(config, adapt=dataclasses.replace(
+        config.adapt, friction_cap=True, local_friction=0.7, patch_radius=patch_radius))
     p = dataclasses.replace(problem, config=cfg)
     cmap = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), p.cmap)
     cmap = cmap._replace(M=jnp.full(cmap.M.shape, 1.5))
@@ -442,11 +450,12 @@ def test_local_friction_caps_the_nodes_near_a_patch_only(setup):
     low = low[[np.median(inv[max(j - h, 0):j + h + 1]) == 1 / 0.3 for j in low]]
     assert list(low) == list(range(10, 20))
     d = np.min(np.linalg.norm(nodes[:, :, None, :] - xy[low][None, None], axis=-1), axis=-1)
-    near = d <= cfg.adapt.radius - 1e-9
-    far = d > cfg.adapt.radius + 1e-9
+    radius = patch_radius or cfg.adapt.radius
+    near = d <= radius - 1e-9
+    far = d > radius + 1e-9
     np.testing.assert_allclose(capped[near], 0.3 * 9.81 / reach)
     np.testing.assert_allclose(capped[far], min(1.5, 1.1 * 9.81 / reach))
-    assert near.sum() > 10
+    assert near.sum() > (100 if patch_radius else 10)
     off = dataclasses.replace(p, config=dataclasses.replace(
         cfg, adapt=dataclasses.replace(cfg.adapt, local_friction=0.0)))
     np.testing.assert_allclose(np.asarray(loop.cap_to_friction(off, cmap, mu, jnp.asarray(True), readings).M),
@@ -454,6 +463,9 @@ def test_local_friction_caps_the_nodes_near_a_patch_only(setup):
     mild = TyreReadings(jnp.asarray(np.where(inv > 1, 1 / 0.9, inv)), readings.use, readings.cg)
     np.testing.assert_allclose(np.asarray(loop.cap_to_friction(p, cmap, mu, jnp.asarray(True), mild).M),
                                min(1.5, 1.1 * 9.81 / reach))
+    # a lap without a fit caps nothing
+    np.testing.assert_array_equal(
+        np.asarray(loop.cap_to_friction(p, cmap, mu, jnp.asarray(False), readings).M), 1.5)
 
 
 def test_read_floor_raises_the_nodes_near_readings_but_not_those_near_a_crash(setup):

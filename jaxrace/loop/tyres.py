@@ -63,7 +63,8 @@ def cap_to_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
     after the first failure, from what the car measured of its own tyres (the friction is
     still never told). With ``readings`` (the lap's ``TyreReadings``) and
     ``adapt.local_friction``, the nodes near samples that read less than that fraction of
-    ``mu`` get the circle of their own reading (``tyre_identification.local_mu``). Every
+    ``mu`` get the circle of their own reading (``tyre_identification.local_mu``), out to
+    ``adapt.patch_radius`` (default ``adapt.radius``). Every
     circle is scaled by ``adapt.cap_share`` (1: the circle itself)."""
     a = problem.config.adapt
     if not (a.friction_cap and a.identify_slip and slip_on(problem)):
@@ -72,14 +73,15 @@ def cap_to_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
     if readings is not None and a.local_friction > 0:
         local, _, patch = patch_readings(problem, readings, mu, fitted)
         local_grip = a.cap_share * local * G
-        halfwidth = window_halfwidth(a.radius, a.map_resolution)
+        reach = a.patch_radius if a.patch_radius > 0 else a.radius
+        halfwidth = window_halfwidth(reach, a.map_resolution)
 
     def capped(M, semi_axis):
         M = jnp.where(fitted, jnp.minimum(M, grip / semi_axis), M)
         if patch is None:
             return M
         return min_near(M, cmap.origin, cmap.resolution, readings.cg.astype(mu.dtype),
-                        local_grip / semi_axis, patch, a.radius, halfwidth)
+                        local_grip / semi_axis, patch, reach, halfwidth)
 
     return _per_channel(problem, cmap, capped, mu.dtype)
 

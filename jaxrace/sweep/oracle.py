@@ -3,7 +3,7 @@
 ``baselines.mintime`` with ``Limits(v_max, a_par_max=g, a_perp_max=g, friction="ellipse")``
 and ``scale`` = the friction field: a point mass on a friction circle of radius ``mu(x) g``
 at its position, the walls less the planner's margin (or the plant's, ``oracle_margin``)
-and its steering limit (``kappa_max``). That is the physical limit the closed loop learns toward (the planner
+and the steering limit (``kappa_steer``: no planner reserve). That is the physical limit the closed loop learns toward (the planner
 starts from the nominal 5 / 7 m/s^2 box or ellipse and the map M scales it towards
 ``mu g``); the car's own limits (tyre saturation knee, drive limit) make the gap of even a
 perfect loop a few percent.
@@ -64,7 +64,7 @@ def identity(track, friction, config, step: float, walls: str, margin: str = "pl
     return {"track_fingerprint": checkpoint.track_fingerprint(track),
             "friction_fingerprint": checkpoint.grid_fingerprint(friction),
             "v_max": float(v.v_max), "g": G, "margin": margin_of(config, margin),
-            "kappa_max": float(v.kappa_max), "step": float(step), "walls": str(walls),
+            "kappa_max": float(v.kappa_steer), "step": float(step), "walls": str(walls),
             "grid_max_iter": GRID_MAX_ITER}
 
 
@@ -88,7 +88,7 @@ def solve(track, friction, config, step: float = 0.2, walls: str = "widths",
     for method, scale, extra in attempts:
         try:
             res = mintime(track, limits, margin_of(config, margin), step=step, scale=scale,
-                          walls=walls, kappa_max=v.kappa_max, **extra)
+                          walls=walls, kappa_max=v.kappa_steer, **extra)
         except (RuntimeError, ValueError) as exc:
             errors.append(f"{method}: {exc}")
             continue
