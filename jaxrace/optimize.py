@@ -38,8 +38,8 @@ from jaxrace.min_curvature import mincurv
 from jaxrace.objective import ObjectiveParams, objective_terms, penalties
 from jaxrace.optimize_nlp import basis_pattern, build_nlp, nlp_factor, nlp_polish
 from jaxrace.program_cache import cached_jit
-from jaxrace.problem import (CURVATURE_BUFFER, RacelineProblem, first_curve, map_limits,
-                             speed_limits, terms, wide_dtype)
+from jaxrace.problem import (CURVATURE_BUFFER, MARGIN_BUFFER, RacelineProblem, first_curve,
+                             map_limits, speed_limits, terms, wide_dtype)
 
 #: Tolerances of the dense re-check: clearance below ``margin - CLEARANCE_TOL`` [m] or a
 #: curvature above ``kappa_max * (1 + CURVATURE_TOL)`` is reported as a violation.
@@ -268,7 +268,7 @@ def optimize(problem: RacelineProblem, cmap: ConstraintMap | None = None, *, the
         theta = np.asarray(res.best_x, dtype=np.float64)
         cma_T = terms(problem, theta, cmap)["T"]
         if o.polish_steps > 0:
-            theta = polish_within_curvature(problem, polish(problem, theta, cmap), cmap)
+            theta = polish_to_dense_check(problem, polish(problem, theta, cmap), cmap)
         nlp = None
         if o.nlp_refine > 0:
             nlp = nlp_polish(problem, theta, cmap, factor=nlp_factor(problem),
@@ -396,24 +396,25 @@ def polish_compiled(problem: RacelineProblem, theta, cmap: ConstraintMap, steps:
                        tuple(tuple(float(v) for v in st) for st in schedule))
 
 
-#: ``polish_within_curvature``: the re-polish's share of ``optimizer.polish_steps``.
+#: ``polish_to_dense_check``: the re-polish's share of ``optimizer.polish_steps``.
 REPOLISH_SHARE = 0.2
 
 
-def polish_within_curvature(problem: RacelineProblem, theta, cmap: ConstraintMap) -> np.ndarray:
-    """``theta`` (4n,), or where its dense check fails on curvature alone (a hairpin's peak
-    between the samples above ``kappa_max``, past ``CURVATURE_BUFFER``), a short polish from
-    it with the curvature limit tightened by that overshoot, if that one passes. Why: the
-    peak between samples depends on the hairpin; with a 0.04 rad steering reserve
-    JFR_racingv5's line planned at 1.200 1/m peaked at 1.211 against 1.206."""
+def polish_to_dense_check(problem: RacelineProblem, theta, cmap: ConstraintMap) -> np.ndarray:
+    """``theta`` (4n,), or where its dense check fails on curvature or clearance (a hairpin's
+    peak or a bulge between the samples, past ``CURVATURE_BUFFER`` / ``MARGIN_BUFFER``), a
+    short polish from it with the limit tightened by the overshoot, if that one passes. Why:
+    what happens between samples depends on the corner; with a 0.04 rad steering reserve
+    JFR_racingv5's line planned at 1.200 1/m peaked at 1.211 against 1.206, and f1_aut's kept
+    0.299 m against the 0.3 m margin."""
     check = dense_check(problem, theta, cmap)
     v = problem.config.vehicle
-    if check.feasible or check.min_clearance < v.margin - CLEARANCE_TOL or \
-            not math.isfinite(check.lap_time):
+    if check.feasible or not math.isfinite(check.lap_time):
         return theta
     p = problem.params
-    tight = dataclasses.replace(problem, params=p._replace(
-        kappa_max=p.kappa_max * (v.kappa_max / check.max_curvature) * (1.0 - CURVATURE_BUFFER)))
+    kappa = p.kappa_max * min(v.kappa_max / check.max_curvature, 1.0) * (1.0 - CURVATURE_BUFFER)
+    margin = p.margin + max(v.margin - check.min_clearance, 0.0) + MARGIN_BUFFER
+    tight = dataclasses.replace(problem, params=p._replace(kappa_max=kappa, margin=margin))
     steps = max(int(REPOLISH_SHARE * problem.config.optimizer.polish_steps), 1)
     again = polish(tight, theta, cmap, steps=steps)
     return again if dense_check(problem, again, cmap).feasible else theta

@@ -45,7 +45,7 @@ from jaxrace.speed_profile import Limits  # noqa: E402
 #: may bulge a few millimetres further out, and the dense check must still pass.
 MARGIN_BUFFER = 0.005
 #: ... and ``kappa_max * (1 - CURVATURE_BUFFER)``: a hairpin's curvature peaks between samples
-#: (JFR_racingv5: 1.352 against 1.348 1/m without it; ``optimize.polish_within_curvature``).
+#: (JFR_racingv5: 1.352 against 1.348 1/m without it; ``optimize.polish_to_dense_check``).
 CURVATURE_BUFFER = 0.005
 
 

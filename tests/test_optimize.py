@@ -116,28 +116,30 @@ def test_evaluate_reproduces_the_summary_lap_time(oval_run):
     assert ev.max_a_par_ratio <= 1.01 and ev.max_a_perp_ratio <= 1.01
 
 
-def test_polish_within_curvature_repairs_a_peak_between_samples(oval_run):
-    """A line whose curvature peaks 1 % above ``kappa_max`` at the dense check is re-polished
-    with the limit tightened by that overshoot: the result passes the dense check (max
-    curvature against the limit, computed there at 10x the samples); a line that passes is
-    returned as it is."""
+@pytest.mark.parametrize("violated", ["curvature", "clearance"])
+def test_polish_to_dense_check_repairs_what_happens_between_samples(oval_run, violated):
+    """A line whose curvature peaks 1 % above ``kappa_max``, or whose clearance falls 3 mm short
+    of the margin, at the dense check is re-polished with that limit tightened by the
+    overshoot: the result passes the dense check (computed there at 10x the samples); a line
+    that passes is returned as it is."""
     import math
 
     track, problem, result, _, _ = oval_run
     theta = optimize.polish(problem, optimize.initial_theta(problem), steps=300)
-    peak = optimize.dense_check(problem, theta).max_curvature
+    first = optimize.dense_check(problem, theta)
+    assert first.feasible
+    np.testing.assert_array_equal(optimize.polish_to_dense_check(problem, theta, problem.cmap),
+                                  theta)
     v = problem.config.vehicle
-    # a steering reserve that puts the planner's limit 1 % below this line's peak
-    reserve = v.delta_max - math.atan(0.99 * peak * v.wheelbase)
-    config = load(None, {"optimizer": dataclasses.asdict(problem.config.optimizer),
-                         "vehicle": {"steer_reserve": reserve}})
+    if violated == "curvature":   # a steering reserve: the limit 1 % below this line's peak
+        change = {"steer_reserve": v.delta_max - math.atan(0.99 * first.max_curvature * v.wheelbase)}
+    else:
+        change = {"margin": first.min_clearance + 0.003}
+    config = load(None, {"optimizer": dataclasses.asdict(problem.config.optimizer), "vehicle": change})
     tight = RacelineProblem.create(config, track)
     before = optimize.dense_check(tight, theta)
-    assert not before.feasible and before.min_clearance >= v.margin
-    repaired = optimize.polish_within_curvature(tight, theta, tight.cmap)
-    after = optimize.dense_check(tight, repaired)
+    assert not before.feasible and len(before.violations) == 1 and violated in before.violations[0]
+    after = optimize.dense_check(tight, optimize.polish_to_dense_check(tight, theta, tight.cmap))
     assert after.feasible, after.violations
     assert after.max_curvature <= config.vehicle.kappa_max * (1 + optimize.CURVATURE_TOL)
-    assert optimize.dense_check(problem, theta).feasible
-    np.testing.assert_array_equal(optimize.polish_within_curvature(problem, theta, problem.cmap),
-                                  theta)
+    assert after.min_clearance >= config.vehicle.margin - optimize.CLEARANCE_TOL
