@@ -197,7 +197,9 @@ class AdaptConfig:
         (0: ``radius``). The readings find a patch where the car drove through it; the
         rest of it, a line a metre further out, is still at the map it had, and the next
         lap's line may go there (Operngasse_9, two patches: lap 3 crashed at the exit of a
-        hairpin 1 m beyond lap 2's readings, at M 0.6 where the patch holds 0.31).
+        hairpin 1 m beyond lap 2's readings, at M 0.6 where the patch holds 0.31). 1.0 m
+        (default; 0.5 and 1.5 measured too, 5 maps x two patches x 2 seeds x 15 laps): no
+        crash from lap 3 on there and on wall1; 1.3-1.7 points slower on f1_aut and wall1.
       read_floor: after a lap whose tyre readings found a patch (a rolling reading below
         ``local_friction`` of the fit), every map node near its readings is at least this share
         of the friction circle they read there (``cap_share`` of it), but for the nodes near a
@@ -244,7 +246,10 @@ class AdaptConfig:
         The MPC's car has tyres: at the grip limit it needs 0.029 rad more steering than
         ``atan(L kappa)``, and one that slid wide needs more to come back. With two 0.22
         patches on JFR_racingv5 every crash from lap 2 on came at full lock in a
-        0.75-0.9 m hairpin planned at 99 % of the kinematic limit.
+        0.75-0.9 m hairpin planned at 99 % of the kinematic limit. 0.04 (default; 5 maps x 4
+        scenarios x 2 seeds x 15 laps): 41 crashes in 600 laps instead of 47, 7 from lap 3 on
+        instead of 12; 0.3-0.4 points slower at high grip on f1_aut and wall1, 1.3-1.5 on
+        JFR's hairpins (0.02: 45 crashes, 11 from lap 3 on; benchmarks/README.md).
     """
 
     laps: int = 10
@@ -276,7 +281,7 @@ class AdaptConfig:
     cap_share: float = 1.0
     par_share: float = 1.0
     local_friction: float = 0.7
-    patch_radius: float = 0.0
+    patch_radius: float = 1.0
     read_floor: float = 0.8
     floor_spare: float = 0.5
     friction_start: float = 0.8
@@ -288,7 +293,7 @@ class AdaptConfig:
     grip_safety: float = 0.05
     grip_min_cut: float = 0.05
     warning_clearance: float = 0.15
-    steer_reserve: float = 0.0
+    steer_reserve: float = 0.04
 
 
 @dataclass(frozen=True)
