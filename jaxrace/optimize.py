@@ -412,9 +412,11 @@ def polish_to_dense_check(problem: RacelineProblem, theta, cmap: ConstraintMap) 
     if check.feasible or not math.isfinite(check.lap_time):
         return theta
     p = problem.params
-    kappa = p.kappa_max * min(v.kappa_max / check.max_curvature, 1.0) * (1.0 - CURVATURE_BUFFER)
-    margin = p.margin + max(v.margin - check.min_clearance, 0.0) + MARGIN_BUFFER
-    tight = dataclasses.replace(problem, params=p._replace(kappa_max=kappa, margin=margin))
+    over = check.max_curvature / v.kappa_max           # > 1: the peak past the limit
+    short = v.margin - check.min_clearance             # > 0: the bulge past the margin
+    tight = dataclasses.replace(problem, params=p._replace(
+        kappa_max=p.kappa_max / over * (1.0 - CURVATURE_BUFFER) if over > 1.0 else p.kappa_max,
+        margin=p.margin + short + MARGIN_BUFFER if short > 0.0 else p.margin))
     steps = max(int(REPOLISH_SHARE * problem.config.optimizer.polish_steps), 1)
     again = polish(tight, theta, cmap, steps=steps)
     return again if dense_check(problem, again, cmap).feasible else theta
