@@ -77,10 +77,13 @@ def run_optimize(job: Job, manager: JobManager) -> None:
         run.record("checkpoint.npz")
         job.curve = curve_view(problem, result.theta, result.spec)
         _adopt_curve(job, result.theta, result.spec)
-        if job.stop_event.is_set():
-            _stopped_optimize(job, result)
-            return
-        _write_optimize(job, manager, run, result)
+        stopped = job.stop_event.is_set()
+        if not stopped:
+            _write_optimize(job, manager, run, result)
+    # only once the folder is closed: its manifest says "stopped" from then on, and a client
+    # that sees the job's status may read it at once
+    if stopped:
+        _stopped_optimize(job, result)
 
 
 def _stopped_optimize(job: Job, result) -> None:
@@ -128,14 +131,14 @@ def run_adapt(job: Job, manager: JobManager) -> None:
     with open_run(out, "adapt", ident, False) as run:
         run.write_text("scenario.toml", scenario_toml(parse_scenario(job.scenario, "scenario")))
         problem, static = _adapt_static(job, manager, run)
-        if job.stop_event.is_set():
-            job.status = "stopped"
-            job.message = "stopped in the static phase (no lap driven)"
-            return
-        result = _drive_laps(job, manager, problem, static, ident)
-        if not result.laps:
-            return
-        _write_adapt(job, manager, run, result)
+        in_static = job.stop_event.is_set()
+        if not in_static:
+            result = _drive_laps(job, manager, problem, static, ident)
+            if result.laps:
+                _write_adapt(job, manager, run, result)
+    if in_static:    # once the folder's manifest says so (as ``run_optimize``)
+        job.status = "stopped"
+        job.message = "stopped in the static phase (no lap driven)"
 
 
 def _adapt_static(job: Job, manager: JobManager, run):
