@@ -241,13 +241,10 @@ class AdaptConfig:
         maps x four scenarios x 2 seeds, 0.9-2.0 points closer to the OCP on f1_aut and wall1
         at high and medium grip, 0.1-14 points with the two patches, 47 crashes in 600 laps
         against 48 (benchmarks/README.md).
-      steer_reserve: the closed loop plans with this ``vehicle.steer_reserve`` [rad]
-        (``problem.loop_config``; the static optimiser keeps the vehicle's, 0 by default).
-        The MPC's car has tyres: at the grip limit it needs 0.029 rad more steering than
-        ``atan(L kappa)``, and one that slid wide needs more to come back. With two 0.22
-        patches on JFR_racingv5 every crash from lap 2 on came at full lock in a
-        0.75-0.9 m hairpin planned at 99 % of the kinematic limit. 0.04 (default; 5 maps x 4
-        scenarios x 2 seeds x 15 laps): 41 crashes in 600 laps instead of 47, 7 from lap 3 on
+      steer_reserve: the closed loop plans with this ``vehicle.steer_reserve`` [rad], whose
+        docstring says why (``problem.loop_config``; the static optimiser keeps the
+        vehicle's, 0 by default, and ``--set vehicle.steer_reserve`` does not reach the
+        loop). 0.04 (default; 5 maps x 4 scenarios x 2 seeds x 15 laps): 41 crashes in 600 laps instead of 47, 7 from lap 3 on
         instead of 12; 0.3-0.4 points slower at high grip on f1_aut and wall1, 1.3-1.5 on
         JFR's hairpins (0.02: 45 crashes, 11 from lap 3 on; benchmarks/README.md).
     """
