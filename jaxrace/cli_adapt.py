@@ -22,6 +22,7 @@ def cmd_adapt(args) -> int:
     from jaxrace.problem import loop_config
 
     config = config_from_args(args)
+    enable_compile_cache(args)   # before the track: its signed distance is cached too
     track = load_track(args.path, args.reverse, args.start)
     config = loop_config(resolve_auto(config, args, track))
     friction = scenarios.load_scenario(config.adapt.scenario, track)
@@ -35,7 +36,6 @@ def _adapt_in(args, config, track, friction, out, run, stop, ident) -> int:
     from jaxrace import loop
     from jaxrace.problem import RacelineProblem
 
-    enable_compile_cache(args)
     laps = config.adapt.laps
     print(f"jaxrace adapt: {track.name}, scenario {config.adapt.scenario}, {laps} laps -> {out}",
           file=sys.stderr)

@@ -62,6 +62,7 @@ def cmd_optimize(args) -> int:
     from jaxrace.outputs import StopRequest
 
     config = config_from_args(args)
+    enable_compile_cache(args)   # before the track: its signed distance is cached too
     track = load_track(args.path, args.reverse, args.start)
     config = resolve_auto(config, args, track)
     out = Path(args.out)
@@ -74,7 +75,6 @@ def _optimize_in(args, config, track, out, run, stop) -> int:
     from jaxrace import export
     from jaxrace.problem import RacelineProblem
 
-    enable_compile_cache(args)
     print(f"jaxrace optimize: {track.name}, {track.length:.1f} m, "
           f"{config.optimizer.n_control} control points, {config.optimizer.generations} generations "
           f"-> {out}", file=sys.stderr)

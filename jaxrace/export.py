@@ -30,19 +30,24 @@ from jaxrace.outputs import strict_json
 
 
 def resample_raceline(theta, spec: nurbs.NurbsSpec, T: float, step: float = 0.05,
-                      n_dense: int = 20000) -> RacelineSamples:
+                      n_dense: int = 20000, arc_length=None) -> RacelineSamples:
     """Sample the raceline every ~``step`` metres of arc length with its speed and acceleration at T.
 
     Args:
       theta: (4n,) parameters; spec: NurbsSpec; T: lap time [s].
       step: target spacing [m] (the lap length is divided into an integer number of steps).
       n_dense: samples of u used to invert the arc length.
+      arc_length: (s (N,), length) [m] of this curve at u = k / N already (the dense check's
+        ``DenseProfiles``), used instead of the n_dense samples.
     """
-    dense = nurbs.curve_from_theta(jnp.asarray(theta), spec, n_dense)
-    u_dense = np.append(dense["u"], 1.0)
-    s_dense = np.append(dense["s"], dense["length"])
-    m = max(int(round(dense["length"] / step)), 8)
-    s = np.arange(m) * dense["length"] / m
+    if arc_length is None:
+        dense = nurbs.curve_from_theta(jnp.asarray(theta), spec, n_dense)
+        arc_length = (dense["s"], dense["length"])
+    s_table, length = np.asarray(arc_length[0], dtype=np.float64), float(arc_length[1])
+    u_dense = np.append(np.arange(len(s_table)) / len(s_table), 1.0)
+    s_dense = np.append(s_table, length)
+    m = max(int(round(length / step)), 8)
+    s = np.arange(m) * length / m
     u = np.interp(s, s_dense, u_dense)
     cs = nurbs.evaluate_at_jit(jnp.asarray(theta), spec, jnp.asarray(u), "auto")
     c, d1, d2 = (np.asarray(a, dtype=np.float64) for a in cs)
@@ -126,7 +131,9 @@ def write_raceline(result, track, out_dir, *, summary: dict | None = None) -> li
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    samples = resample_raceline(result.theta, result.spec, result.lap_time)
+    profiles = result.check.profiles   # the dense check's arc length: no second curve program
+    samples = resample_raceline(result.theta, result.spec, result.lap_time, arc_length=None
+                                if profiles is None else (profiles.s, profiles.length))
     to_world = getattr(track, "to_world", lambda a: a)
     xy = to_world(np.stack([samples.x, samples.y], 1))
     samples = samples._replace(x=xy[:, 0], y=xy[:, 1])

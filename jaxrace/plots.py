@@ -2,7 +2,6 @@
 gathers the arrays a figure draws)."""
 from __future__ import annotations
 
-import functools
 
 import numpy as np
 
@@ -144,53 +143,33 @@ def plot_profiles(s, v, a_par, a_perp, v_max, a_par_max, a_perp_max, axes=None, 
     return axes
 
 
-@functools.lru_cache(maxsize=None)
-def _figure_arrays():
-    """The samples, limits and profiles ``save_raceline_figures`` draws, as one compiled
-    program (theta, spec, S, cmap, v_max, T, combined) (spec, S, combined static)."""
-    import jax
-
-    from jaxrace import nurbs, timing
-    from jaxrace.constraint_map import limits_at
-
-    def arrays(theta, spec, n_samples, cmap, v_max, T, combined):
-        cs = nurbs.evaluate(theta, spec, n_samples)
-        a_par_max, a_perp_max = limits_at(cmap, cs.c)
-        prof = timing.profiles(cs.d1, cs.d2, a_par_max, a_perp_max, v_max, T=T, combined=combined)
-        return cs, a_par_max, a_perp_max, prof
-
-    return jax.jit(arrays, static_argnums=(1, 2, 6))
+#: Samples drawn per figure curve at most (the dense check has up to 10x the optimiser's).
+FIGURE_SAMPLES = 2000
 
 
 def save_raceline_figures(result, track, out_dir) -> list:
     """``raceline.png`` (walls, raceline coloured by speed) and ``profiles.png`` for an
-    ``optimize.RacelineResult``; returns the written paths."""
+    ``optimize.RacelineResult``; returns the written paths. The curves are the dense check's
+    samples (``result.check.profiles``), thinned to ``FIGURE_SAMPLES``."""
     from pathlib import Path
-
-    import jax.numpy as jnp
 
     plt = _pyplot()
     out = Path(out_dir)
-    S = 4000
-    v = result.config.vehicle
-    cs, a_par_max, a_perp_max, prof = _figure_arrays()(
-        jnp.asarray(result.theta), result.spec, S, result.constraint_map, v.v_max,
-        result.lap_time, bool(v.combined))
-    c = np.asarray(cs.c)
-    speed = np.linalg.norm(np.asarray(cs.d1), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) / S)])
+    prof = result.check.profiles
+    step = max(1, -(-len(prof.s) // FIGURE_SAMPLES))
+    prof = prof._replace(**{k: a[::step] for k, a in prof._asdict().items() if k != "length"})
     fig, ax = plt.subplots(figsize=(9, 9))
-    plot_raceline(track, c, np.asarray(prof.v), ax,
+    plot_raceline(track, prof.c, prof.v, ax,
                   title=f"{track.name}: lap {result.lap_time:.3f} s"
                         + ("" if result.check.feasible else " (violates the dense check)"))
     paths = [out / "raceline.png", out / "profiles.png"]
-    fig.savefig(paths[0], dpi=120, bbox_inches="tight")
+    fig.savefig(paths[0], dpi=120, bbox_inches="tight")   # crops the equal-aspect map's margins
     plt.close(fig)
-    fig, axes = plt.subplots(3, 1, figsize=(10, 7), sharex=True)
-    plot_profiles(s, np.asarray(prof.v), np.asarray(prof.a_par), np.asarray(prof.a_perp), v.v_max,
-                  np.asarray(a_par_max), np.asarray(a_perp_max), axes,
+    fig, axes = plt.subplots(3, 1, figsize=(10, 7), sharex=True, layout="constrained")
+    plot_profiles(prof.s, prof.v, prof.a_par, prof.a_perp, result.config.vehicle.v_max,
+                  prof.a_par_max, prof.a_perp_max, axes,
                   title=f"{track.name}: profiles at T = {result.lap_time:.3f} s")
-    fig.savefig(paths[1], dpi=120, bbox_inches="tight")
+    fig.savefig(paths[1], dpi=120)
     plt.close(fig)
     return paths
 

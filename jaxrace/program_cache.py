@@ -17,6 +17,7 @@ that does not pickle, a closure without a key, an array spread over several devi
 through plain ``jax.jit``, as does every call while the cache is off: it is off unless
 ``enable`` is called (the command line does, beside the compilation cache; ``--no-cache``
 keeps both off). Files are written atomically and never evicted (20-400 kB a program).
+``cached_arrays`` keeps numpy results the same way (a track's signed distance).
 """
 from __future__ import annotations
 
@@ -253,6 +254,39 @@ def _write(path: Path, data: bytes) -> None:
     with open(tmp, "wb") as fh:
         fh.write(data)
     os.replace(tmp, path)
+
+
+def cached_arrays(fun, *arrays, **params) -> tuple:
+    """``fun(*arrays, **params)``, a tuple of numpy arrays, kept in the folder's ``arrays/``
+    while the cache is on (else just computed): for numpy work that a warm run would
+    otherwise repeat, such as a track's signed-distance grid (0.3 s of a 10 s run on kidney).
+
+    The key is the function's module and name, each array's shape, dtype and bytes, the
+    params' repr and the package's source (``source_digest``); a file that does not load is
+    computed and written again."""
+    if _FOLDER is None:
+        return fun(*arrays, **params)
+    h = hashlib.sha256(repr((fun.__module__, fun.__qualname__, sorted(params.items()))).encode())
+    h.update(source_digest().encode())
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(repr((a.shape, a.dtype.str)).encode())
+        h.update(a.tobytes())
+    path = _FOLDER / "arrays" / f"{h.hexdigest()[:32]}.npz"
+    try:
+        with np.load(path, allow_pickle=False) as stored:
+            return tuple(stored[f"out{i}"] for i in range(len(stored.files)))
+    except Exception:   # missing, truncated or stale: compute it
+        pass
+    out = tuple(fun(*arrays, **params))
+    try:
+        buf = io.BytesIO()
+        np.savez(buf, **{f"out{i}": np.asarray(a) for i, a in enumerate(out)})
+        path.parent.mkdir(exist_ok=True)
+        _write(path, buf.getvalue())
+    except OSError:   # a read-only cache: the result is still right
+        pass
+    return out
 
 
 def cached_jit(fun=None, *, static_argnums=(), static_argnames=(), key=None):

@@ -37,6 +37,7 @@ import numpy as np
 from jaxrace import io as _io
 from jaxrace.path import (closed_arclength, left_normal, segment_lengths, signed_area, smooth_closed,
                           tangents_curvature)
+from jaxrace.program_cache import cached_arrays
 from jaxrace.track_checks import _as_arrays, _validated
 from jaxrace.track_map import map_lap
 from jaxrace.track_repair import _checked_widths
@@ -198,7 +199,7 @@ class Track:
         right = xy - w_right[:, None] * normal
         if sdf is None:
             sdf_resolution = _sdf_resolution(left, right, float(sdf_resolution), src)
-            sdf, sdf_origin = corridor_sdf(left, right, sdf_resolution)
+            sdf, sdf_origin = cached_arrays(corridor_sdf, left, right, resolution=sdf_resolution)
         return cls(name=name, source=str(src), xy=xy, w_right=w_right, w_left=w_left, s=s,
                    length=length, tangent=tangent, normal=normal, curvature=kappa,
                    left_boundary=left, right_boundary=right, sdf=np.asarray(sdf, dtype=np.float64),

@@ -55,6 +55,23 @@ def test_exports_agree_with_summary(oval_run):
     assert json.loads((out / "summary.json").read_text())["feasible"] is True
 
 
+def test_dense_profiles_are_the_lap(oval_run):
+    """The dense check's samples (what the figures draw) integrate to its lap time and to the
+    exported raceline's length, and stay within their limits."""
+    track, problem, result, _, out = oval_run
+    prof = result.check.profiles
+    rl = io.read_raceline_csv(out / "raceline.csv")
+    length = rl.s[-1] + np.linalg.norm(rl.xy[0] - rl.xy[-1])
+    closed = lambda a: np.append(a, a[0])  # noqa: E731
+    s = np.append(prof.s, prof.s[-1] + np.linalg.norm(prof.c[0] - prof.c[-1]))
+    assert s[-1] == pytest.approx(length, rel=1e-4)
+    v = closed(prof.v)
+    assert np.sum(np.diff(s) * 2.0 / (v[1:] + v[:-1])) == pytest.approx(result.lap_time, rel=1e-3)
+    assert np.all(np.abs(prof.a_par) <= prof.a_par_max * (1 + 1e-6))
+    assert np.all(np.abs(prof.a_perp) <= prof.a_perp_max * (1 + 1e-6))
+    assert np.max(np.abs(prof.a_perp) / prof.a_perp_max) > 0.99   # the lap is limit-bound somewhere
+
+
 def test_dense_check_reports_a_violation(oval_run):
     """A raceline pushed 0.5 m outward is reported infeasible, with the clearance named."""
     track, problem, result, _, _ = oval_run

@@ -225,3 +225,42 @@ def test_inside_another_trace_it_is_the_plain_jit(folder):
     np.testing.assert_array_equal(np.asarray(jax.jit(lambda v: f(v) * 2.0)(x)), (0.5 * x + 1.0) * 2.0)
     np.testing.assert_array_equal(np.asarray(jax.vmap(f)(x)), 0.5 * x + 1.0)
     assert not _files(folder)
+
+
+CALLS = []
+
+
+def distances(points, centre, power=1.0):
+    """numpy work for cached_arrays; every computation is counted in CALLS."""
+    CALLS.append(power)
+    d = np.linalg.norm(points - centre, axis=1)
+    return d ** power, np.array([d.min()])
+
+
+def test_cached_arrays_keeps_a_numpy_result_keyed_by_its_inputs(folder):
+    """The second call with equal inputs reads the folder (nothing computed); other bytes,
+    another parameter or a damaged file compute afresh; with the cache off it just computes."""
+    rng = np.random.default_rng(0)
+    points, centre = rng.normal(size=(50, 2)), np.zeros(2)
+    CALLS.clear()
+    first = program_cache.cached_arrays(distances, points, centre, power=2.0)
+    again = program_cache.cached_arrays(distances, points.copy(), centre, power=2.0)
+    assert CALLS == [2.0]
+    for a, b, ref in zip(first, again, distances(points, centre, power=2.0)):
+        np.testing.assert_array_equal(a, ref)
+        np.testing.assert_array_equal(b, ref)
+    CALLS.clear()
+    program_cache.cached_arrays(distances, points, centre, power=1.0)
+    moved = points.copy()
+    moved[3, 0] += 1e-12
+    program_cache.cached_arrays(distances, moved, centre, power=2.0)
+    assert CALLS == [1.0, 2.0]
+    for path in (folder / "arrays").glob("*.npz"):
+        path.write_bytes(b"not an archive")
+    CALLS.clear()
+    again = program_cache.cached_arrays(distances, points, centre, power=2.0)
+    np.testing.assert_array_equal(again[0], np.linalg.norm(points, axis=1) ** 2)
+    assert CALLS == [2.0]
+    program_cache.disable()
+    program_cache.cached_arrays(distances, points, centre, power=2.0)
+    assert CALLS == [2.0, 2.0]
