@@ -10,15 +10,23 @@ from jaxrace.run_callbacks import ProgressPrinter
 from jaxrace.run_options import enable_compile_cache, preload_plotting, resolve_auto
 
 
-def _static_phase(problem, out, resume: bool, prefix: str, stop=None):
+def _static_phase(problem, out, resume: bool, prefix: str, stop=None, on_first_block=None):
     """Run ``optimize`` with a progress line and a checkpoint in ``out``; print its result.
-    ``stop()`` true ends CMA-ES after the current block (its checkpoint is written)."""
+    ``stop()`` true ends CMA-ES after the current block (its checkpoint is written);
+    ``on_first_block()`` runs once, after the first block."""
     from jaxrace import optimize
 
     o = problem.config.optimizer
     printer = ProgressPrinter(problem, problem.cmap, o.generations, prefix=prefix)
-    result = optimize.optimize(problem, callback=lambda p: printer(p) or bool(stop and stop()),
-                               checkpoint=out / "checkpoint.npz", resume=resume)
+    pending = [on_first_block] if on_first_block is not None else []
+
+    def callback(progress):
+        while pending:
+            pending.pop()()
+        return printer(progress) or bool(stop and stop())
+
+    result = optimize.optimize(problem, callback=callback, checkpoint=out / "checkpoint.npz",
+                               resume=resume)
     printer.close()
     if o.polish_steps > 0:   # the polished line's time: the IPOPT polish's start, or the result's
         polished = result.check.lap_time_opt if result.nlp is None else result.nlp.start_lap_time
@@ -79,8 +87,10 @@ def _optimize_in(args, config, track, out, run, stop) -> int:
           f"{config.optimizer.n_control} control points, {config.optimizer.generations} generations "
           f"-> {out}", file=sys.stderr)
     problem = RacelineProblem.create(config, track)
-    preload_plotting(args)
-    result = _static_phase(problem, out, run.resumed, "optimize", stop)
+    # pyplot's import starts once CMA-ES runs: the main thread then waits on XLA, whereas
+    # beside the first curve (casadi, numpy) it slowed that by 0.3-0.45 s
+    result = _static_phase(problem, out, run.resumed, "optimize", stop,
+                           on_first_block=lambda: preload_plotting(args))
     run.record("checkpoint.npz")
     if stop.requested:
         return _stopped(stop, args)
