@@ -160,6 +160,10 @@ def _validate_vehicle_adapt(config: Config, source: str) -> None:
     if not 0.0 <= ad.steer_reserve < config.vehicle.delta_max:
         raise ConfigError(f"{source}: [adapt] steer_reserve must be in [0, [vehicle] delta_max) "
                           f"rad, got {ad.steer_reserve}")
+    floor = 1.0 / config.sim.lap_budget ** 2   # the paced lap must fit the simulator's budget
+    if not floor < ad.sighting_pace <= 1.0:
+        raise ConfigError(f"{source}: [adapt] sighting_pace must be in (1 / [sim] lap_budget^2 = "
+                          f"{floor:.3g}, 1], got {ad.sighting_pace!r}")
     if not 0.0 <= ad.patch_radius <= 10.0:
         raise ConfigError(f"{source}: [adapt] patch_radius must be in [0, 10] m, got {ad.patch_radius!r}")
     if not 0.0 <= ad.warning_clearance <= 5.0:

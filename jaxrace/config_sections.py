@@ -247,6 +247,15 @@ class AdaptConfig:
         loop). 0.04 (default; 5 maps x 4 scenarios x 2 seeds x 15 laps): 41 crashes in 600 laps instead of 47, 7 from lap 3 on
         instead of 12; 0.3-0.4 points slower at high grip on f1_aut and wall1, 1.3-1.5 on
         JFR's hairpins (0.02: 45 crashes, 11 from lap 3 on; benchmarks/README.md).
+      sighting_pace: until the map is started from the tyres (the first clean lap with a tyre
+        fit, ``start_on``; at most ``loop.SIGHTING_LAPS`` laps), the car drives its raceline at
+        this share of the planned accelerations (the same path in T / sqrt(pace)): sighting
+        laps whose tyre readings start the map (``friction_start``) before the car meets
+        limits it was never shown; from such a lap without a crash the map learns nothing
+        else (``loop.drive_and_learn``). 1: off (the paper: lap 1 at the static pace). 0.3
+        (default; 5 maps x 4 scenarios x 3 seeds x 15 laps): 17 crashes in 900 laps, and on
+        the seeds both ran 12 in 600 instead of 41 at 1 (most of those in laps 1-2, the static
+        line at mu 0.6 or in a mu 0.22 patch); 0.5: 26 in 900 (benchmarks/README.md).
     """
 
     laps: int = 10
@@ -291,6 +300,7 @@ class AdaptConfig:
     grip_min_cut: float = 0.05
     warning_clearance: float = 0.15
     steer_reserve: float = 0.04
+    sighting_pace: float = 0.3
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,9 @@ from jaxrace.vehicle import uniform_friction
 
 SMALL = {"optimizer": {"n_control": 16, "n_samples": 300, "generations": 10, "block": 5,
                        "polish_steps": 800},
-         "adapt": {"generations_per_lap": 5, "polish_steps": 200, "failure_backoff": 0.5}}
+         # the paper's loop (lap 1 at the static pace); the sighting lap has its own test
+         "adapt": {"generations_per_lap": 5, "polish_steps": 200, "failure_backoff": 0.5,
+                   "sighting_pace": 1.0}}
 
 
 def friction(track, mu):
@@ -595,3 +597,27 @@ def test_executed_clearance_on_a_ring_is_the_footprint_distance_to_the_circles()
         want.append(min(np.min(rad - 2.2), np.min(3.8 - rad)))
     np.testing.assert_allclose(got, want, atol=0.01)
     assert np.ptp(want) > 0.3                   # the poses span near-wall and open space
+
+
+def test_sighting_lap_drives_the_same_path_slower_and_keeps_the_map(setup):
+    """``adapt.sighting_pace`` p: lap 1 is planned at T / sqrt(p) (the time scaling is one
+    factor in time, so every acceleration is p times the static line's); at 0.5 g, where the
+    static pace slides, the sighting lap at p = 0.4 does not crash, and the map after it is the
+    friction start from its tyre readings alone: with the start (and the caps) off it is the
+    prior."""
+    track, config, problem, state = setup
+    static_T = float(loop.reference_of(problem, state.theta, loop.state_map(problem, state)).T)
+    pace = 0.4
+    adapt = dataclasses.replace(config.adapt, sighting_pace=pace, friction_start=0.0,
+                                friction_cap=False, read_floor=0.0, local_friction=0.0)
+    paced = dataclasses.replace(problem, config=dataclasses.replace(config, adapt=adapt))
+    new, laps = loop.run(paced, state, friction(track, 0.5), 1)
+    first = laps[0]
+    assert float(first.planned_lap_time) == pytest.approx(static_T / np.sqrt(pace), rel=1e-5)
+    assert not first.crashed
+    assert first.executed_lap_time == pytest.approx(first.planned_lap_time, rel=0.05)
+    assert int(first.cells_updated) == 0
+    np.testing.assert_array_equal(np.asarray(new.M), np.asarray(state.M))
+    # lap 2 drives the plan at full pace again
+    _, laps2 = loop.run(paced, new, friction(track, 0.5), 2)   # up to lap 2
+    assert float(laps2[0].planned_lap_time) < 0.8 * float(first.planned_lap_time)

@@ -164,14 +164,15 @@ def planning_map(cmap: ConstraintMap, explore) -> ConstraintMap:
     return cmap._replace(M=bonus(cmap.M, cmap.V))
 
 
-def reference_of(problem: RacelineProblem, theta, cmap: ConstraintMap) -> Reference:
+def reference_of(problem: RacelineProblem, theta, cmap: ConstraintMap, pace=1.0) -> Reference:
     """The raceline as a ``Reference``: K = n_samples samples c(k/K) with exact derivatives,
-    timed by the time scaling on ``cmap``."""
+    timed by the time scaling on ``cmap``; ``pace`` < 1 drives the same path at that share of
+    its accelerations (lap time T / sqrt(pace): the time scaling is one factor in time)."""
     v = problem.config.vehicle
     cs = nurbs.evaluate(theta, problem.spec, problem.n_samples)
     a_par, a_perp = map_limits(cmap, cs.c)
     T = timing.lap_time(cs.d1, cs.d2, a_par, a_perp, v.v_max, v.combined)
-    return reference_from_derivatives(cs.c, cs.d1, cs.d2, T)
+    return reference_from_derivatives(cs.c, cs.d1, cs.d2, T / jnp.sqrt(jnp.asarray(pace, T.dtype)))
 
 
 def drive(problem: RacelineProblem, ref: Reference, friction: Grid, key=None,
@@ -335,6 +336,10 @@ def _observed_range(cmap: ConstraintMap, V0: float):
     return lo, hi
 
 
+#: The most laps at ``adapt.sighting_pace`` (they end with the map's start from the tyres).
+SIGHTING_LAPS = 3
+
+
 def _started(state: LoopState):
     """Whether the run's map was started at the friction circle (a state built without the
     flag counts as started after its first lap)."""
@@ -374,13 +379,20 @@ def drive_and_learn(problem: RacelineProblem, state: LoopState, friction: Grid) 
     g = state.gains
     lap_no = state.lap + 1
     cmap = state_map(problem, state)
-    ref = reference_of(problem, state.theta, planning_map(cmap, g.explore))
+    pace = problem.config.adapt.sighting_pace
+    sighting = (pace < 1.0) & ~_started(state) & (lap_no <= SIGHTING_LAPS)
+    ref = reference_of(problem, state.theta, planning_map(cmap, g.explore), jnp.where(sighting, pace, 1.0))
     lap = drive(problem, ref, friction, jax.random.fold_in(jax.random.PRNGKey(state.seed), lap_no),
                 state.mpc_slip_mu)
     readings = tyre_readings(problem, lap, state.mpc_slip_mu.dtype)
     slip_mu, fitted = next_slip_mu(problem, readings, state.mpc_slip_mu)
     fb = g.feedback._replace(w_plus=g.feedback.w_plus * state.progress_scale)
     learned = learn(problem, cmap, ref, lap, fb)
+    if pace < 1.0:   # a sighting lap without a crash shows the tyres, not the map's limits
+        keep = sighting & ~lap.crashed
+        learned = learned._replace(
+            cmap=jax.tree_util.tree_map(lambda old, new: jnp.where(keep, old, new), cmap, learned.cmap),
+            cells_updated=jnp.where(keep, 0, learned.cells_updated))
     # the start trusts a uniform grip: not after a lap that crashed (a patch, or less grip)
     start_now = start_lap(problem, state, lap_no, lap.crashed)
     started = start_at_friction(problem, learned.cmap, slip_mu, fitted, start_now)
