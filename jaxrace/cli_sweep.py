@@ -44,8 +44,8 @@ def cmd_sweep(args) -> int:
     if spec.config.optimizer.dtype == "float64":
         import jax
         jax.config.update("jax_enable_x64", True)
+    enable_compile_cache(args)   # before the tracks: their signed distances are cached too
     plans = sweep.plan_sweep(spec)   # tracks and scenarios are checked before the folder is
-    enable_compile_cache(args)
     cells = sum(len(p.cells) for p in plans)
     groups = ", ".join(f"{p.name} {len(p.groups)}" for p in plans)
     print(f"jaxrace sweep: {len(plans)} track(s) x {len(spec.scenarios)} scenario(s) x "
