@@ -204,8 +204,10 @@ def bench_step(repeats, batch=4, overrides=None):
 
     The config is ``jaxrace adapt``'s default (``overrides`` applied), on kidney and the
     default scenario; the state is the one after the static phase (``optimize.optimize``,
-    timed too), so the timed lap is lap 1 driven on the static raceline. The batch members
-    differ in their CMA-ES seed; all drive the same friction field.
+    timed too), so the timed lap is lap 1 driven on the static raceline, at its own pace:
+    ``adapt.sighting_pace`` is set to 1 here (a sighting lap is 1 / sqrt(pace) times longer in
+    simulated time, 1.83x at the default 0.3, and would time that instead of a racing lap).
+    The batch members differ in their CMA-ES seed; all drive the same friction field.
     """
     from jaxrace import loop, optimize
     from jaxrace.config import load
@@ -213,7 +215,9 @@ def bench_step(repeats, batch=4, overrides=None):
     from jaxrace.scenarios import load_scenario
     from jaxrace.track import DEFAULT_TRACK
 
-    config = loop_config(load(None, overrides or {}))
+    overrides = dict(overrides or {})
+    overrides["adapt"] = {**overrides.get("adapt", {}), "sighting_pace": 1.0}
+    config = loop_config(load(None, overrides))
     track = Track.builtin(DEFAULT_TRACK)
     friction = load_scenario(config.adapt.scenario, track)
     problem = RacelineProblem.create(config, track)
