@@ -43,7 +43,7 @@ _NONNEGATIVE = {
                   "polish_steps", "nlp_refine", "nlp_rounds"},
     "adapt": {"laps", "generations_per_lap", "polish_steps", "w_plus", "Q", "M_min",
               "relative_progress", "explore"},
-    "sim": {"q_pos", "q_head", "q_v", "r_da", "r_ddd", "r_a", "r_dd", "w_bound", "mpc_slip_mu", "mpc_slip_heading", "disturbance_gain", "disturbance_lateral", "disturbance_yaw", "v_switch",
+    "sim": {"q_pos", "q_head", "q_v", "r_da", "r_ddd", "r_a", "r_dd", "w_bound", "mpc_slip_mu", "mpc_slip_heading", "mpc_load_transfer", "disturbance_gain", "disturbance_lateral", "disturbance_yaw", "v_switch",
             "delay_steps", "noise_pos", "noise_heading", "noise_steer", "noise_speed"},
 }
 #: Plants the simulator offers (``[sim] plant``).
@@ -206,7 +206,8 @@ def _validate_sim(config: Config, source: str) -> None:
                           f"{', '.join(map(repr, CLOCKS))}, got {sim.reference_clock!r}")
     if not sim.tyre_E <= 1.0:
         raise ConfigError(f"{source}: [sim] tyre_E must be <= 1 (the Magic Formula), got {sim.tyre_E}")
-    for key in ("disturbance_gain", "disturbance_lateral", "disturbance_yaw", "mpc_slip_heading"):
+    for key in ("disturbance_gain", "disturbance_lateral", "disturbance_yaw", "mpc_slip_heading",
+                "mpc_load_transfer"):
         if not getattr(sim, key) <= 1.0:
             raise ConfigError(f"{source}: [sim] {key} must be in [0, 1], got {getattr(sim, key)}")
     if sim.delay_steps > 20:

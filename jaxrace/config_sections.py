@@ -332,6 +332,12 @@ class SimConfig:
         know shows as tracking error; 0: plain KS (always for the kinematic plant).
       mpc_slip_heading: 1 or 0: the MPC's heading reference turned into the turn by the
         model's steady rear slip angle (``mpc.heading_reference``; 0: the path's tangent).
+      mpc_load_transfer: 1 or 0: the MPC's slip model loads its axles by the reference's
+        longitudinal acceleration at each stage (CoG height ``h``; ``vehicle.loaded_slip``,
+        ``mpc.stage_vehicles``; 0: the static loads). 1 (default; 5 maps x 4 scenarios x 3
+        seeds x 15 laps): 9 crashes in 900 laps instead of 17 (3 from lap 3 on instead of 9),
+        and 1.5 points closer to the OCP at high grip on f1_aut and wall1, 2.5 at low grip on
+        wall1 (benchmarks/README.md).
       disturbance_gain: filter gain in [0, 1] of the MPC's disturbance estimate (offset-free
         MPC: the sideways drift and yaw-rate offset the kinematic model misses,
         ``mpc.update_disturbance``; 0: the nominal model alone); disturbance_lateral,
@@ -382,6 +388,7 @@ class SimConfig:
     w_bound: float = 1e3
     mpc_slip_mu: float = 1.0
     mpc_slip_heading: float = 1.0
+    mpc_load_transfer: float = 1.0
     disturbance_gain: float = 0.0
     disturbance_lateral: float = 1.0
     disturbance_yaw: float = 1.0

@@ -52,7 +52,7 @@ import jax.numpy as jnp
 from jaxrace.config import SimConfig as _S  # every default below is written once, there
 from jaxrace.mpc_riccati import backward_pass, stage_step  # noqa: F401 (re-exported)
 from jaxrace.reference import Reference, RefPoint, reference_at
-from jaxrace.vehicle import VehicleParams, ks_step
+from jaxrace.vehicle import VehicleParams, ks_step, loaded_slip
 
 
 class MPCConfig(NamedTuple):
@@ -129,7 +129,8 @@ def unwrap_heading(theta_ref, theta0):
 def heading_reference(ref_h: RefPoint, theta0, vehicle: VehicleParams, on):
     """The heading (N,) the car's body must have along the horizon reference: the path's
     heading, unwrapped from theta0, plus (``on`` = 1) the rear axle's steady slip angle
-    ``alpha_r = k_r v^2 kappa`` of the model (``vehicle.ks_dynamics``). Why: a car with
+    ``alpha_r = k_r v^2 kappa`` of the model (``vehicle.ks_dynamics``; ``vehicle`` scalar
+    or per stage, ``stage_vehicles``). Why: a car with
     tyres moves along its path with the body yawed into the turn by ``alpha_r`` (0.14 rad
     at 8 m/s^2 on mu 1.1); a heading cost on the path's tangent alone fights the slip the
     model predicts (measured: 0.1-0.5 points of lap time at the end of 15 laps)."""
@@ -168,14 +169,34 @@ def model_step(x, u, d, vehicle: VehicleParams, dt):
     return xn + dt * jnp.stack([-d[0] * jnp.sin(th), d[0] * jnp.cos(th), d[1], zero, zero])
 
 
-def rollout(x0, U, vehicle: VehicleParams, dt, d=None):
-    """Predicted states (N, 5) x_1..x_N of the model from x0 (5,) under U (N, 2) (d: (2,) disturbance)."""
+def stage_vehicles(vehicle: VehicleParams, a_ref, dtype) -> VehicleParams:
+    """The prediction model's car at each stage: ``vehicle`` with the steady slip loaded
+    by the reference's longitudinal acceleration ``a_ref`` (N,) [m/s^2] there
+    (``vehicle.loaded_slip``); every leaf (N,). Why the reference's and not the
+    predicted input's: with the load on the decision variable the linearised model
+    steers with the brake, and the MPC oscillated bang-bang in braking zones (kidney at
+    9 m/s); the reference's is a known function of the stage."""
+    a_ref = jnp.asarray(a_ref, dtype)
+    loaded = jax.vmap(lambda a: loaded_slip(vehicle, a))(a_ref)
+    return jax.tree_util.tree_map(lambda leaf: jnp.broadcast_to(jnp.asarray(leaf, dtype), a_ref.shape),
+                                  loaded)
+
+
+def _stages(vehicle: VehicleParams, n, dtype, stages):
+    """``stages`` if given, else ``vehicle`` at every one of n stages (unloaded)."""
+    return stage_vehicles(vehicle, jnp.zeros(n, dtype), dtype) if stages is None else stages
+
+
+def rollout(x0, U, vehicle: VehicleParams, dt, d=None, stages=None):
+    """Predicted states (N, 5) x_1..x_N of the model from x0 (5,) under U (N, 2) (d: (2,)
+    disturbance; stages: the car per stage, ``stage_vehicles``, default ``vehicle`` unloaded)."""
     d = jnp.zeros(2, U.dtype) if d is None else d
 
-    def step(x, u):
-        xn = model_step(x, u, d, vehicle, dt)
+    def step(x, inp):
+        u, car = inp
+        xn = model_step(x, u, d, car, dt)
         return xn, xn
-    return jax.lax.scan(step, x0, U)[1]
+    return jax.lax.scan(step, x0, (U, _stages(vehicle, U.shape[0], U.dtype, stages)))[1]
 
 
 #: The disturbance estimate is clipped here: [m/s] sideways, [rad/s] in yaw rate.
@@ -193,7 +214,7 @@ def update_disturbance(d, x_prev, u_prev, x, gain, mask, vehicle: VehicleParams,
     slower than ``v tan(delta) / L``; the kinematic model alone then tracks with a steady
     offset (ST plant, 3 m circle at 5 m/s^2: 6.3 cm; with gain 0.03: 0.5 cm after 4 s).
     """
-    pred = ks_step(x_prev, u_prev, vehicle, period)
+    pred = ks_step(x_prev, u_prev, loaded_slip(vehicle, u_prev[0]), period)
     th = pred[2]
     r = x - pred
     raw = jnp.stack([(-jnp.sin(th) * r[0] + jnp.cos(th) * r[1]) / period,
@@ -212,8 +233,9 @@ def _cost(X, U, u_prev, p_ref, th_ref, v_ref, w, vehicle):
 
 def ocp_cost(x0, U, u_prev, ref_h: RefPoint, w: MPCWeights, vehicle: VehicleParams, dt, d=None):
     """The OCP objective for inputs U (N, 2) from x0 (5,) with horizon reference ref_h (N,): a scalar."""
-    X = rollout(x0, U, vehicle, dt, d)
-    th = heading_reference(ref_h, x0[2], vehicle, w.slip_heading)
+    stages = stage_vehicles(vehicle, ref_h.a_par, U.dtype)
+    X = rollout(x0, U, vehicle, dt, d, stages)
+    th = heading_reference(ref_h, x0[2], stages, w.slip_heading)
     return _cost(X, U, u_prev, ref_h.xy, th, ref_h.speed, w, vehicle)
 
 
@@ -234,7 +256,7 @@ def _state_derivatives(x, p_ref, th_ref, v_ref, w: MPCWeights, vehicle: VehicleP
     return g, h
 
 
-def _linearise(x0, U, X, u_prev, p_ref, th_ref, v_ref, w, vehicle, dt, d):
+def _linearise(x0, U, X, u_prev, p_ref, th_ref, v_ref, w, vehicle, dt, d, stages):
     """Model Jacobians and cost derivatives along (X, U): the inputs of ``backward_pass``.
 
     Returns a tuple of (N, ...) arrays: J (N, 5, 3), the derivatives of
@@ -247,31 +269,31 @@ def _linearise(x0, U, X, u_prev, p_ref, th_ref, v_ref, w, vehicle, dt, d):
     Uprev = jnp.concatenate([u_prev[None], U[:-1]])
     eye = jnp.eye(5, dtype=U.dtype)
 
-    def jac(x, u):   # five forward-mode directions instead of a dense 5 x 7 Jacobian
-        tangent = lambda e: jax.jvp(lambda z: model_step(z[:5], z[5:], d, vehicle, dt),  # noqa: E731
+    def jac(x, u, car):   # five forward-mode directions instead of a dense 5 x 7 Jacobian
+        tangent = lambda e: jax.jvp(lambda z: model_step(z[:5], z[5:], d, car, dt),  # noqa: E731
                                     (jnp.concatenate([x, u]),),
                                     (jnp.concatenate([jnp.zeros(2, x.dtype), e]),))[1][:3]
         return jax.vmap(tangent)(eye)
-    Jm = jax.vmap(jac)(Xprev, U)
+    Jm = jax.vmap(jac)(Xprev, U, stages)
     g, h = jax.vmap(_state_derivatives, (0, 0, 0, 0, None, None))(X, p_ref, th_ref, v_ref, w, vehicle)
     return Jm, g, h, U - Uprev
 
 
-def _forward(x0, u_prev, U, X, k, K, alpha, lo, hi, vehicle, dt, d):
+def _forward(x0, u_prev, U, X, k, K, alpha, lo, hi, stages, dt, d):
     """Closed-loop rollout u = clip(U + alpha k + K (z - z_bar)) of the nominal model: (U_new, X_new)."""
     Zbar = jnp.concatenate([jnp.concatenate([x0[None], X[:-1]]),
                             jnp.concatenate([u_prev[None], U[:-1]])], -1)
 
     def step(carry, inp):
         x, up = carry
-        ub, kk, KK, zb = inp
+        ub, kk, KK, zb, car = inp
         dz = jnp.concatenate([x, up]) - zb
         fb = sum(KK[:, j] * dz[j] for j in range(7))        # unrolled: see the note above
         u = jnp.clip(ub + alpha * kk + fb, lo, hi)
-        xn = model_step(x, u, d, vehicle, dt)
+        xn = model_step(x, u, d, car, dt)
         return (xn, u), (u, xn)
 
-    return jax.lax.scan(step, (x0, u_prev), (U, k, K, Zbar))[1]
+    return jax.lax.scan(step, (x0, u_prev), (U, k, K, Zbar, stages))[1]
 
 
 def solve(x0, U, u_prev, ref_h: RefPoint, w: MPCWeights, vehicle: VehicleParams,
@@ -290,19 +312,20 @@ def solve(x0, U, u_prev, ref_h: RefPoint, w: MPCWeights, vehicle: VehicleParams,
     dt = config.dt
     lo, hi = _bounds(vehicle, U.dtype)
     U = jnp.clip(U, lo, hi)
-    th_ref = heading_reference(ref_h, x0[2], vehicle, w.slip_heading)
+    stages = stage_vehicles(vehicle, ref_h.a_par, U.dtype)
+    th_ref = heading_reference(ref_h, x0[2], stages, w.slip_heading)
     alphas = jnp.array(config.alphas, U.dtype)
     cost = lambda X, Uc: _cost(X, Uc, u_prev, ref_h.xy, th_ref, ref_h.speed, w, vehicle)  # noqa: E731
     d = jnp.zeros(2, U.dtype) if d is None else jnp.asarray(d, U.dtype)
-    X = rollout(x0, U, vehicle, dt, d)
+    X = rollout(x0, U, vehicle, dt, d, stages)
     J0 = cost(X, U)
 
     def iteration(_, carry):
         U, X, J = carry
-        lin = _linearise(x0, U, X, u_prev, ref_h.xy, th_ref, ref_h.speed, w, vehicle, dt, d)
+        lin = _linearise(x0, U, X, u_prev, ref_h.xy, th_ref, ref_h.speed, w, vehicle, dt, d, stages)
         k, K = backward_pass(lin, U, lo, hi, w, dt)
         Uc, Xc = jax.vmap(_forward, (None, None, None, None, None, None, 0) + (None,) * 5)(
-            x0, u_prev, U, X, k, K, alphas, lo, hi, vehicle, dt, d)
+            x0, u_prev, U, X, k, K, alphas, lo, hi, stages, dt, d)
         Jc = jax.vmap(cost)(Xc, Uc)
         best = jnp.argmin(Jc)
         # keep the current inputs unless a step lowers the cost (monotone)

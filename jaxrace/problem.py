@@ -95,7 +95,7 @@ def mpc_slip(config: Config) -> dict:
     s = config.sim
     if s.plant == "kinematic" or s.mpc_slip_mu <= 0:
         return {"slip_front": 0.0, "slip_rear": 0.0}
-    return slip_at(config, s.mpc_slip_mu)
+    return {**slip_at(config, s.mpc_slip_mu), "load_height": s.h * s.mpc_load_transfer}
 
 
 def slip_at(config: Config, mu) -> dict:

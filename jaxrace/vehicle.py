@@ -74,6 +74,9 @@ class VehicleParams(NamedTuple):
       slip_front, slip_rear: ``1 / (mu C_S)`` per axle [rad]: the steady tyre slip per g of
         lateral acceleration the MPC's model assumes (``ks_dynamics``); 0 (default): the
         plain KS model.
+      load_height: centre-of-gravity height [m] of the load transfer the MPC's slip model
+        takes from the reference's longitudinal acceleration (``loaded_slip``); 0 (default):
+        none.
     """
 
     lf: float = _V.wheelbase - _S.lr
@@ -90,6 +93,7 @@ class VehicleParams(NamedTuple):
     grip_knee: float = _S.grip_knee
     slip_front: float = 0.0
     slip_rear: float = 0.0
+    load_height: float = 0.0
 
     @property
     def wheelbase(self):
@@ -134,9 +138,10 @@ def ks_dynamics(x, u, p: VehicleParams):
     acceleration). With ``delta = L kappa + alpha_f - alpha_r`` the path curvature is
     ``tan(delta) / (L + (k_f - k_r) v^2)`` (``k_f - k_r``: the understeer gradient) and the
     rear axle drifts outward at ``v alpha_r``. Still five states: the offset of a car's
-    steady cornering, not its slip dynamics. The load transfer (``h``) is left out on
-    purpose: with it the linearised model steers with the brake, and the MPC oscillates
-    bang-bang in the braking zones (kidney at 9 m/s).
+    steady cornering, not its slip dynamics. The load transfer (``h``) is not in it: with it
+    on the input ``a`` the linearised model steers with the brake, and the MPC oscillates
+    bang-bang in the braking zones (kidney at 9 m/s); the MPC loads each stage by the
+    reference's acceleration instead (``loaded_slip``, ``mpc.stage_vehicles``).
     """
     theta, delta, v = x[2], x[3], x[4]
     k_f, k_r = p.slip_front / p.g, p.slip_rear / p.g
@@ -146,6 +151,26 @@ def ks_dynamics(x, u, p: VehicleParams):
     return jnp.stack([v * jnp.cos(theta) + drift * jnp.sin(theta),
                       v * jnp.sin(theta) - drift * jnp.cos(theta),
                       v * kappa, u[1], u[0]])
+
+
+def loaded_slip(p: VehicleParams, a):
+    """``p`` with each axle's steady slip at longitudinal acceleration ``a`` [m/s^2] (a scalar).
+
+    CommonRoad's ST car loads its axles ``Fz_f ~ g lr - a h`` and ``Fz_r ~ g lf + a h``
+    (``h = p.load_height``), and a linear tyre slips in inverse proportion to its load, so
+    the slips of ``ks_dynamics`` scale by ``g lr / (g lr - a h)`` and ``g lf / (g lf + a h)``
+    (each load floored at a quarter of the static one). Why: at mu 1.1 accelerating at
+    5 m/s^2 through a bend the front slips 1.28x and the rear 0.81x the static slip, so the
+    car needs about four times the steer the static model predicts beyond ``L kappa``
+    (kidney at 9 m/s: 0.09 rad against 0.027), and when the throttle lifts the steer it
+    needs drops at once; the MPC's model without it let the car drift 0.1 m toward the wall
+    there. ``h = 0`` or ``a = 0``: ``p`` unchanged.
+    """
+    ah = a * p.load_height
+    g_lr, g_lf = p.g * p.lr, p.g * p.lf
+    front = g_lr / jnp.maximum(g_lr - ah, 0.25 * g_lr)
+    rear = g_lf / jnp.maximum(g_lf + ah, 0.25 * g_lf)
+    return p._replace(slip_front=p.slip_front * front, slip_rear=p.slip_rear * rear)
 
 
 def plant_dynamics(x, u, mu, p: VehicleParams):

@@ -235,3 +235,25 @@ def test_disturbance_estimate_converges_to_a_constant_drift():
     masked = M.update_disturbance(jnp.zeros(2), x, u, x_next, 1.0, jnp.asarray([1.0, 0.0]), VP,
                                   period)
     assert float(masked[1]) == 0.0
+
+
+def test_solve_with_the_loaded_slip_model_reaches_a_stationary_point_of_its_cost(track_ref):
+    """With per-stage loads (``stage_vehicles`` from the reference's a_par) the iLQR's
+    linearisation, forward pass and cost use one model: its converged inputs are a
+    stationary point of ``ocp_cost`` (autodiff gradient) and differ from the unloaded ones."""
+    veh = VehicleParams(slip_front=1.0 / 4.718, slip_rear=1.0 / 5.4562, load_height=0.074)
+    t = 2.0
+    rh = M.horizon_reference(track_ref, t, CFG)
+    assert float(jnp.max(jnp.abs(rh.a_par))) > 1.0           # the loads change along the horizon
+    x = perturbed_state(track_ref, t)
+    U0 = M.feedforward(x, rh, veh, CFG)
+    run = jax.jit(lambda v: M.solve(x, U0, U0[0], rh, W, v, CFG, iters=40))
+    U, J = run(veh)
+    cost = lambda U, v=veh: M.ocp_cost(x, U, U0[0], rh, W, v, CFG.dt)  # noqa: E731
+    assert float(J) == pytest.approx(float(cost(U)), rel=1e-12)
+    g = np.asarray(jax.grad(cost)(U))
+    lo, hi = np.array([-VP.a_max, -VP.delta_dot_max]), np.array([VP.a_max, VP.delta_dot_max])
+    free = (np.asarray(U) > lo + 1e-6) & (np.asarray(U) < hi - 1e-6)
+    assert np.max(np.abs(g[free])) < 1e-6 * max(float(J), 1.0)
+    U_static, _ = run(veh._replace(load_height=0.0))
+    assert float(jnp.max(jnp.abs(U[:, 1] - U_static[:, 1]))) > 1e-3

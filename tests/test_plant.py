@@ -14,7 +14,7 @@ from jaxrace.plant import (DelayLine, PlantParams, constrain_input, delay_init, 
                            footprint_points, from_cr_input, from_kinematic, magic_formula,
                            noisy_observation, observe, pacejka_dynamics, plant_step, spun,
                            st_dynamics, steady_cornering, to_cr_input)
-from jaxrace.vehicle import VehicleParams, ks_dynamics, uniform_friction
+from jaxrace.vehicle import VehicleParams, ks_dynamics, loaded_slip, uniform_friction
 
 P = PlantParams()
 G = 9.81
@@ -249,6 +249,38 @@ def test_slip_aware_ks_model_predicts_the_st_rear_axle_in_steady_cornering():
                                   np.asarray(jnp.stack([6.0 * jnp.cos(0.3), 6.0 * jnp.sin(0.3),
                                                         6.0 * jnp.tan(0.2) / VehicleParams().wheelbase,
                                                         1.0, 1.0])))
+
+
+def test_loaded_slip_predicts_the_st_car_cornering_under_acceleration():
+    # vehicle.loaded_slip: the ST car loads its axles by the longitudinal acceleration a. At each a,
+    # the ST plant's cornering equilibrium (psi_ddot = beta_dot = 0 under input a, by Newton on
+    # st_dynamics) against the KS model with the loaded slip: yaw rate and the rear axle's drift.
+    model = VehicleParams(lf=P.lf, lr=P.lr, slip_front=1.0 / (P.mu * P.C_Sf),
+                          slip_rear=1.0 / (P.mu * P.C_Sr), load_height=P.h)
+    # CoG speed [m/s] and yaw rate [rad/s]: a_y 5.4 m/s^2, below the critical speed of the
+    # oversteer that braking at 4 m/s^2 gives (8.8 m/s)
+    v, r = 6.0, 0.9
+    for a in (-4.0, -2.0, 2.0, 5.0):
+        def equilibrium(z, a=a):        # z = (delta, beta)
+            x7 = jnp.array([0.0, 0.0, z[0], v, 0.0, r, z[1]])
+            return st_dynamics(x7, jnp.array([0.0, a]), P.mu, P)[5:7]
+        z = jnp.array([0.1, 0.0])
+        for _ in range(12):
+            z = z - jnp.linalg.solve(jax.jacfwd(equilibrium)(z), equilibrium(z))
+        assert float(jnp.max(jnp.abs(equilibrium(z)))) < 1e-9
+        beta = float(z[1])
+        x5 = observe(jnp.array([0.0, 0.0, z[0], v, 0.0, r, beta]), P)
+        drift_st = -(v * math.sin(beta) - P.lr * r)
+        th = float(x5[2])
+        drift = lambda f: float(f[0]) * math.sin(th) - float(f[1]) * math.cos(th)  # noqa: E731
+        f = ks_dynamics(x5, jnp.zeros(2), loaded_slip(model, a))
+        assert float(f[2]) == pytest.approx(r, rel=1.5e-2)
+        assert drift(f) == pytest.approx(drift_st, rel=3e-2)
+        static = ks_dynamics(x5, jnp.zeros(2), model)          # the unloaded slip: 30-78 % off
+        assert abs(float(static[2]) - r) > 20 * abs(float(f[2]) - r)
+    # no height, or no acceleration: the static slip exactly
+    assert loaded_slip(model, 0.0).slip_front == pytest.approx(model.slip_front, rel=1e-15)
+    assert float(loaded_slip(model._replace(load_height=0.0), 5.0).slip_rear) == model.slip_rear
 
 
 def test_mpc_heading_reference_has_the_st_cars_rear_slip_in_steady_cornering():
