@@ -178,3 +178,16 @@ def with_scale(cmap: ConstraintMap, M, V=None) -> ConstraintMap:
     if V.shape != cmap.V.shape:
         raise ValueError(f"with_scale: V must have shape {cmap.V.shape}, got {V.shape}")
     return cmap._replace(M=M, V=V)
+
+
+def observed_range(cmap: ConstraintMap, V0: float):
+    """(min, max) of M over the cells an update has touched (their V left V0), else of all M;
+    over both channels of a split map."""
+    M, V = cmap.M, cmap.V
+    if cmap.split:
+        M, V = jnp.stack([M, cmap.M_perp]), jnp.stack([V, cmap.V_perp])
+    seen = ~jnp.isclose(V, V0, rtol=1e-6, atol=0.0)
+    any_seen = jnp.any(seen)
+    lo = jnp.where(any_seen, jnp.min(jnp.where(seen, M, jnp.inf)), jnp.min(M))
+    hi = jnp.where(any_seen, jnp.max(jnp.where(seen, M, -jnp.inf)), jnp.max(M))
+    return lo, hi

@@ -177,7 +177,7 @@ def write_laps_csv(records, path) -> Path:
     """The per-lap table (one row per ``loop.LapRecord``) as CSV."""
     path = Path(path)
     fields = ["lap", "planned_lap_time", "executed_lap_time", "max_e_hat", "mean_e_hat", "crashed",
-              "map_min", "map_max", "cells_updated", "generations", "mpc_slip_mu"]
+              "map_min", "map_max", "cells_updated", "generations", "mpc_slip_mu", "sighting"]
     lines = [",".join(fields)]
     for r in records:
         lines.append(",".join(_csv_value(getattr(r, f)) for f in fields))

@@ -204,21 +204,37 @@ def plot_convergence(history, feedback_start: int, lap_ends=None, ax=None, *, ti
 
 
 def plot_lap_times(laps, static_lap_time: float | None = None, ax=None, *, title=None):
-    """Planned and executed lap time per lap (crashes marked)."""
+    """Planned and executed lap time per lap (crashes marked; sighting laps, driven slower on
+    purpose, hollow and left off the scale, their times written at the top)."""
     if ax is None:
         _, ax = _pyplot().subplots(figsize=(7, 4))
     n = np.array([r.lap for r in laps])
     planned = np.array([r.planned_lap_time for r in laps])
     executed = np.array([r.executed_lap_time for r in laps], dtype=float)
     crashed = np.array([r.crashed for r in laps], dtype=bool)
-    ax.plot(n, planned, "o--", color="tab:gray", label="planned")
+    sighting = np.array([getattr(r, "sighting", False) for r in laps], dtype=bool)
     ok = np.isfinite(executed)
-    ax.plot(n[ok], executed[ok], "o-", color="tab:blue", label="executed")
+    ax.plot(n[~sighting], planned[~sighting], "o--", color="tab:gray", label="planned")
+    ax.plot(n[ok & ~sighting], executed[ok & ~sighting], "o-", color="tab:blue", label="executed")
+    if sighting.any():
+        ax.plot(n[sighting & ok], executed[sighting & ok], "o", mfc="none", color="tab:blue",
+                label="sighting lap (slower on purpose)")
     if crashed.any():
         y = np.where(np.isfinite(executed), executed, planned)
         ax.plot(n[crashed], y[crashed], "x", color="tab:red", ms=10, mew=2, label="crash")
     if static_lap_time is not None:
         ax.axhline(static_lap_time, color="k", lw=0.8, ls=":", label="static plan")
+    scale = np.concatenate([planned[~sighting], executed[ok & ~sighting],
+                            [] if static_lap_time is None else [static_lap_time]])
+    if sighting.any() and scale.size:    # the sighting lap's 1.8x would flatten the rest
+        lo, hi = float(scale.min()), float(scale.max())
+        pad = 0.08 * (hi - lo) + 1e-3 * hi
+        ax.set_ylim(lo - pad, hi + 3 * pad)
+        ax.set_xlim(n.min() - 0.5, n.max() + 0.5)
+        for i in np.flatnonzero(sighting & ok & (executed > hi + 3 * pad)):
+            ax.annotate(f"sighting lap {n[i]}: {executed[i]:.2f} s", (n[i], hi + 3 * pad),
+                        xytext=(-6, -22), textcoords="offset points", ha="left", fontsize=8,
+                        color="tab:blue", arrowprops=dict(arrowstyle="->", lw=0.9, color="tab:blue"))
     return _finish(ax, "lap", "lap time [s]", title or "lap times")
 
 

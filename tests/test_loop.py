@@ -617,7 +617,11 @@ def test_sighting_lap_drives_the_same_path_slower_and_keeps_the_map(setup):
     assert not first.crashed
     assert first.executed_lap_time == pytest.approx(first.planned_lap_time, rel=0.05)
     assert int(first.cells_updated) == 0
+    assert first.sighting and not first.failed
+    assert "sighting" in loop.lap_line(first)
     np.testing.assert_array_equal(np.asarray(new.M), np.asarray(state.M))
+    np.testing.assert_array_equal(np.asarray(new.failure_nodes), np.asarray(state.failure_nodes))
     # lap 2 drives the plan at full pace again
     _, laps2 = loop.run(paced, new, friction(track, 0.5), 2)   # up to lap 2
     assert float(laps2[0].planned_lap_time) < 0.8 * float(first.planned_lap_time)
+    assert not laps2[0].sighting

@@ -25,7 +25,7 @@ the static phase's own CMA-ES block and polish), hands each record to callbacks
 """
 from jaxrace.loop.host import (AdaptResult, Lap, adapt, final_raceline, host_step, lap_line, run,  # noqa: F401
                                state_arrays, state_from_arrays, summary, to_host, unbatch)
-from jaxrace.loop.lap_step import (LapRecord, Learned, LoopGains, LoopState, _observed_range,  # noqa: F401
+from jaxrace.loop.lap_step import (LapRecord, Learned, LoopGains, LoopState,  # noqa: F401
                                    arc_length_of, batch_step, cap_to_friction, drive, init_state, learn,
                                    loop_gains, planning_map, reference_of, state_map,
                                    step, step_jit)

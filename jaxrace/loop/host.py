@@ -39,6 +39,7 @@ class Lap(NamedTuple):
     reference: np.ndarray
     history: np.ndarray
     mpc_slip_mu: float = math.nan
+    sighting: bool = False
 
 
 def to_host(record: LapRecord) -> Lap:
@@ -52,7 +53,8 @@ def to_host(record: LapRecord) -> Lap:
                map_min=float(r.map_min), map_max=float(r.map_max),
                cells_updated=int(r.cells_updated), generations=int(r.generations),
                path=r.path[r.valid], reference=r.reference, history=hist,
-               mpc_slip_mu=float(r.mpc_slip_mu))
+               mpc_slip_mu=float(r.mpc_slip_mu),
+               sighting=False if r.sighting is None else bool(r.sighting))
 
 
 def unbatch(record, i: int):
@@ -107,7 +109,8 @@ def lap_line(lap: Lap, seconds: float | None = None) -> str:
     tyres = f"; MPC tyres mu {lap.mpc_slip_mu:.2f}" if lap.mpc_slip_mu > 0 else ""
     return (f"lap {lap.lap:2d}: planned {lap.planned_lap_time:6.3f} s, executed "
             f"{lap.executed_lap_time:6.3f} s, max e_hat {lap.max_e_hat:.3f} m"
-            f"{', CRASH' if lap.crashed else ''}{', SPIN' if lap.spun else ''}; map {lap.map_min:.2f}-{lap.map_max:.2f} "
+            f"{', CRASH' if lap.crashed else ''}{', SPIN' if lap.spun else ''}"
+            f"{', sighting' if lap.sighting else ''}; map {lap.map_min:.2f}-{lap.map_max:.2f} "
             f"({lap.cells_updated} cells){tyres}{tail}")
 
 
@@ -115,7 +118,8 @@ def summary(laps: Sequence[Lap], static_lap_time: float, feedback_start: int) ->
     """Headline figures and the per-lap table of a closed-loop run (plain dict for JSON)."""
     done = [r.executed_lap_time for r in laps if math.isfinite(r.executed_lap_time)]
     keep = ("lap", "planned_lap_time", "executed_lap_time", "max_e_hat", "mean_e_hat", "crashed",
-            "spun", "failed", "map_min", "map_max", "cells_updated", "generations", "mpc_slip_mu")
+            "spun", "failed", "map_min", "map_max", "cells_updated", "generations", "mpc_slip_mu",
+            "sighting")
     return {"static_planned_lap_time_s": static_lap_time,
             "first_lap_executed_s": laps[0].executed_lap_time if laps else None,
             "best_executed_lap_time_s": min(done) if done else None,

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxrace import cmaes, feedback, nurbs, sim, timing
-from jaxrace.constraint_map import ConstraintMap, lateral_scale_at, scale_at, split_map
+from jaxrace.constraint_map import ConstraintMap, lateral_scale_at, observed_range, scale_at, split_map
 from jaxrace.feedback import FeedbackParams
 from jaxrace.grid import Grid
 from jaxrace.loop.replan import replan
@@ -89,6 +89,7 @@ class LapRecord(NamedTuple):
       reference: (K, 2) the planned raceline that was driven [m].
       history: (G,) best cost per warm CMA-ES generation after the lap (NaN once stopped).
       mpc_slip_mu: friction of the MPC's slip model on this lap (0: a model without slip).
+      sighting: the lap was driven at ``adapt.sighting_pace``.
     """
 
     lap: jnp.ndarray
@@ -108,6 +109,7 @@ class LapRecord(NamedTuple):
     reference: jnp.ndarray
     history: jnp.ndarray
     mpc_slip_mu: jnp.ndarray
+    sighting: jnp.ndarray | None = None
 
 
 # ----------------------------------------------------------------------------- pieces
@@ -323,19 +325,6 @@ def _grip_errors(problem: RacelineProblem, cmap: ConstraintMap, lap: sim.LapResu
     return feedback.grip_errors(grip, m_planned, a.grip_safety, a.grip_min_cut)
 
 
-def _observed_range(cmap: ConstraintMap, V0: float):
-    """(min, max) of M over the cells an update has touched (their V left V0), else of all M;
-    over both channels of a split map."""
-    M, V = cmap.M, cmap.V
-    if cmap.split:
-        M, V = jnp.stack([M, cmap.M_perp]), jnp.stack([V, cmap.V_perp])
-    seen = ~jnp.isclose(V, V0, rtol=1e-6, atol=0.0)
-    any_seen = jnp.any(seen)
-    lo = jnp.where(any_seen, jnp.min(jnp.where(seen, M, jnp.inf)), jnp.min(M))
-    hi = jnp.where(any_seen, jnp.max(jnp.where(seen, M, -jnp.inf)), jnp.max(M))
-    return lo, hi
-
-
 #: The most laps at ``adapt.sighting_pace`` (they end with the map's start from the tyres).
 SIGHTING_LAPS = 3
 
@@ -388,11 +377,12 @@ def drive_and_learn(problem: RacelineProblem, state: LoopState, friction: Grid) 
     slip_mu, fitted = next_slip_mu(problem, readings, state.mpc_slip_mu)
     fb = g.feedback._replace(w_plus=g.feedback.w_plus * state.progress_scale)
     learned = learn(problem, cmap, ref, lap, fb)
-    if pace < 1.0:   # a sighting lap without a crash shows the tyres, not the map's limits
+    if pace < 1.0:   # a clean sighting lap shows the tyres, not the map's limits: nor its failures
         keep = sighting & ~lap.crashed
-        learned = learned._replace(
-            cmap=jax.tree_util.tree_map(lambda old, new: jnp.where(keep, old, new), cmap, learned.cmap),
-            cells_updated=jnp.where(keep, 0, learned.cells_updated))
+        learned = Learned(jax.tree_util.tree_map(lambda old, new: jnp.where(keep, old, new), cmap,
+                                                 learned.cmap),
+                          jnp.where(keep, 0, learned.cells_updated), learned.failed & ~keep,
+                          learned.failing & ~keep)
     # the start trusts a uniform grip: not after a lap that crashed (a patch, or less grip)
     start_now = start_lap(problem, state, lap_no, lap.crashed)
     started = start_at_friction(problem, learned.cmap, slip_mu, fitted, start_now)
@@ -406,7 +396,7 @@ def drive_and_learn(problem: RacelineProblem, state: LoopState, friction: Grid) 
     scale = jnp.where(learned.failed, state.progress_scale * g.failure_backoff, state.progress_scale)
     e = jnp.where(lap.valid, lap.e_hat, jnp.nan)
     any_valid = jnp.any(lap.valid)
-    lo, hi = _observed_range(learned.cmap, problem.config.adapt.V0)
+    lo, hi = observed_range(learned.cmap, problem.config.adapt.V0)
     record = LapRecord(
         lap=lap_no, planned_lap_time=ref.T,
         executed_lap_time=jnp.where(lap.lap_completed, lap.lap_time, jnp.inf),
@@ -415,7 +405,8 @@ def drive_and_learn(problem: RacelineProblem, state: LoopState, friction: Grid) 
         crashed=lap.crashed, spun=lap.spun, failed=learned.failed, map_min=lo, map_max=hi,
         cells_updated=learned.cells_updated, generations=state.generations,
         path=lap.states[:, :2], valid=lap.valid, reference=ref.xy, history=None,
-        mpc_slip_mu=state.mpc_slip_mu if slip_on(problem) else jnp.zeros_like(state.mpc_slip_mu))
+        mpc_slip_mu=state.mpc_slip_mu if slip_on(problem) else jnp.zeros_like(state.mpc_slip_mu),
+        sighting=sighting)
     new = state._replace(M=learned.cmap.M, V=learned.cmap.V, progress_scale=scale, lap=lap_no,
                          M_perp=learned.cmap.M_perp, V_perp=learned.cmap.V_perp, mpc_slip_mu=slip_mu,
                          started=_started(state) | (start_now & fitted), failure_nodes=spared)

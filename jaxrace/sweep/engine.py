@@ -45,7 +45,7 @@ _BULKY = ("path", "valid", "reference", "history")
 #: LapRecord fields kept per lap and cell (the scalars: lap times, errors, flags, map range).
 RECORD_FIELDS = _record_fields()
 _INT_FIELDS = ("lap", "cells_updated", "generations")
-_BOOL_FIELDS = ("crashed", "spun", "failed")
+_BOOL_FIELDS = ("crashed", "spun", "failed", "sighting")
 
 
 class TrackPlan(NamedTuple):

@@ -20,7 +20,7 @@ import numpy as np
 
 LAP_COLUMNS = ("track", "scenario", "seed", "setting", "lap", "planned_lap_time_s",
                "executed_lap_time_s", "max_e_hat_m", "crashed", "spun", "map_min", "map_max",
-               "mpc_slip_mu", "oracle_gap_pct")
+               "mpc_slip_mu", "sighting", "oracle_gap_pct")
 SUMMARY_COLUMNS = ("track", "scenario", "seed", "setting", "laps", "static_lap_s", "best_lap_s",
                    "last_lap_s", "gain_pct", "oracle_lap_s", "oracle_gap_pct", "crashes",
                    "settled_lap")
@@ -75,6 +75,7 @@ def lap_rows(cells, laps: dict, oracles: dict) -> list[dict]:
                          "spun": bool(r.get("spun", False)),
                          "map_min": float(r["map_min"]), "map_max": float(r["map_max"]),
                          "mpc_slip_mu": float(r.get("mpc_slip_mu", math.nan)),
+                         "sighting": bool(r.get("sighting", False)),
                          "oracle_gap_pct": gap_pct(float(r["executed_lap_time"]), oracle)})
     return rows
 
