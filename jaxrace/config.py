@@ -166,6 +166,8 @@ def _validate_vehicle_adapt(config: Config, source: str) -> None:
                           f"{floor:.3g}, 1], got {ad.sighting_pace!r}")
     if not 0.0 <= ad.patch_radius <= 10.0:
         raise ConfigError(f"{source}: [adapt] patch_radius must be in [0, 10] m, got {ad.patch_radius!r}")
+    if not 0.0 <= ad.warning_grip_share <= 1.0:
+        raise ConfigError(f"{source}: [adapt] warning_grip_share must be in [0, 1], got {ad.warning_grip_share!r}")
     if not 0.0 <= ad.warning_clearance <= 5.0:
         raise ConfigError(f"{source}: [adapt] warning_clearance must be in [0, 5] m, got {ad.warning_clearance!r}")
     if not 0.0 <= ad.crash_cut <= 5.0:

@@ -241,6 +241,10 @@ class AdaptConfig:
         maps x four scenarios x 2 seeds, 0.9-2.0 points closer to the OCP on f1_aut and wall1
         at high and medium grip, 0.1-14 points with the two patches, 47 crashes in 600 laps
         against 48 (benchmarks/README.md).
+      warning_grip_share: a warning (not the crash) where the reference asked for less than
+        this share of the friction circle the tyres read there (``feedback.grip_demand`` over
+        the lap's tyre fit, or the patch reading where one is lower) is the tracker's, not the
+        grip's: its error is held just below ``e_th`` (0: off; needs ``identify_slip``).
       steer_reserve: the closed loop plans with this ``vehicle.steer_reserve`` [rad], whose
         docstring says why (``problem.loop_config``; the static optimiser keeps the
         vehicle's, 0 by default, and ``--set vehicle.steer_reserve`` does not reach the
@@ -299,6 +303,7 @@ class AdaptConfig:
     grip_safety: float = 0.05
     grip_min_cut: float = 0.05
     warning_clearance: float = 0.15
+    warning_grip_share: float = 0.0
     steer_reserve: float = 0.04
     sighting_pace: float = 0.3
 

@@ -237,18 +237,31 @@ def footprint_error(states, e_hat, ref_xy, ref_heading, i_min, lr, length, width
     return jnp.maximum(jnp.max(jnp.abs(lateral), axis=-1) - 0.5 * width, e_hat)
 
 
+def hold_warnings(e_hat, e_th, where, keep=None):
+    """(J,) ``e_hat`` with each warning (``e_hat >= e_th``) at the samples ``where`` (J,) bool
+    held just below ``e_th`` (the map there neither falls nor rises); ``keep`` (J,) bool:
+    samples never held (the crash)."""
+    e_hat = jnp.asarray(e_hat)
+    held = (e_hat >= e_th) & where
+    if keep is not None:
+        held = held & ~keep
+    return jnp.where(held, jnp.minimum(e_hat, e_th * (1.0 - 1e-6)).astype(e_hat.dtype), e_hat)
+
+
 def open_space_warnings(e_hat, clearance, e_th, open_clearance, keep=None):
     """(J,) ``e_hat`` with each warning (``e_hat >= e_th``) where the car's footprint had at
     least ``open_clearance`` [m] to every wall (``clearance`` (J,) [m]) held just below
     ``e_th``: a tracker that errs in open space has not found the grip's limit, and the
     map there should neither fall nor rise. ``keep`` (J,) bool: samples never held (the
     crash)."""
-    e_hat = jnp.asarray(e_hat)
-    below = e_th * (1.0 - 1e-6)
-    held = (e_hat >= e_th) & (clearance >= open_clearance)
-    if keep is not None:
-        held = held & ~keep
-    return jnp.where(held, jnp.minimum(e_hat, below).astype(e_hat.dtype), e_hat)
+    return hold_warnings(e_hat, e_th, clearance >= open_clearance, keep)
+
+
+def grip_demand(speed, curvature, a_par, mu, g=9.81):
+    """(J,) share of the friction circle ``mu g`` a reference asks for: ``sqrt(a_par^2 +
+    (v^2 kappa)^2) / (mu g)`` (speed [m/s], curvature [1/m], a_par [m/s^2], mu [-], each (J,))."""
+    a_perp = speed * speed * curvature
+    return jnp.sqrt(a_par * a_par + a_perp * a_perp) / jnp.maximum(mu * g, 1e-9)
 
 
 def limit_utilisation(speed, curvature, a_par, a_par_max, a_perp_max, combined: bool = False):

@@ -156,6 +156,9 @@ def save_raceline_figures(result, track, out_dir) -> list:
     plt = _pyplot()
     out = Path(out_dir)
     prof = result.check.profiles
+    if prof is None:
+        raise ValueError("save_raceline_figures: the result's DenseCheck has no profiles; "
+                         "build it with dense_check.dense_check, which samples them")
     step = max(1, -(-len(prof.s) // FIGURE_SAMPLES))
     prof = prof._replace(**{k: a[::step] for k, a in prof._asdict().items() if k != "length"})
     fig, ax = plt.subplots(figsize=(9, 9))

@@ -1,4 +1,6 @@
 """Blame regions and the map update against a literal pure-Python transcription of the paper."""
+import math
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -298,6 +300,19 @@ def test_footprint_error_of_an_aligned_and_a_yawed_car():
         assert g == pytest.approx(expected, abs=1e-12)
     assert got[0] == pytest.approx(0.05) and got[1] == pytest.approx(0.08)
     assert got[2] == pytest.approx((lr + L / 2) * np.sin(0.16) + W / 2 * np.cos(0.16) - W / 2)
+
+
+def test_grip_demand_is_the_planned_acceleration_over_the_friction_circle():
+    """sqrt(a_par^2 + (v^2 kappa)^2) / (mu g), by hand; a warning asked for less than the share
+    is held below e_th, one that asked for more or where the friction is unknown (NaN) is not."""
+    v, kappa, a_par = jnp.array([5.0, 8.0, 8.0]), jnp.array([0.2, -0.1, 0.1]), jnp.array([3.0, -4.0, 0.0])
+    mu = jnp.array([0.9, 1.1, jnp.nan])
+    d = np.asarray(fb.grip_demand(v, kappa, a_par, mu))
+    np.testing.assert_allclose(d[:2], [math.hypot(3.0, 5.0) / (0.9 * 9.81),
+                                       math.hypot(4.0, 6.4) / (1.1 * 9.81)], rtol=1e-12)
+    assert np.isnan(d[2])
+    out = np.asarray(fb.hold_warnings(jnp.array([0.2, 0.2, 0.2]), 0.1, jnp.asarray(d) < 0.68))
+    assert out[0] < 0.1 and out[1] == 0.2 and out[2] == 0.2      # d = 0.66, 0.70 and NaN
 
 
 def test_open_space_warnings_hold_only_the_warnings_far_from_the_walls():

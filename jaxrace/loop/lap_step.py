@@ -12,7 +12,7 @@ from jaxrace.feedback import FeedbackParams
 from jaxrace.grid import Grid
 from jaxrace.loop.replan import replan
 from jaxrace.loop.tyres import (cap_to_friction, failure_nodes, floor_to_readings, next_slip_mu,
-                                slip_on, start_at_friction, tyre_readings)
+                                patch_readings, slip_on, start_at_friction, tyre_readings)
 from jaxrace.plant import footprint_clearance
 from jaxrace.problem import (RacelineProblem, feedback_params, map_limits, mpc_weights, plant_params,
                              sim_settings, slip_at, vehicle_params, wide_dtype)
@@ -233,13 +233,14 @@ class Learned(NamedTuple):
 
 
 def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: sim.LapResult,
-          fb: FeedbackParams) -> Learned:
+          fb: FeedbackParams, grip_mu=None) -> Learned:
     """Blame regions + Kalman map update from one executed lap (paper Sec. III-D).
 
     ``fb.w_plus`` already includes the progress scale. ``failed`` is True where any
     executed sample got a conservative (negative) modulated error, i.e. it reached
     ``e_th`` or ended the lap in a crash. A split map updates each channel with its weight
-    of every sample's error (``feedback.channel_weights``).
+    of every sample's error (``feedback.channel_weights``). ``grip_mu`` (J,): the tyres'
+    friction read at each sample (NaN: unknown), for ``adapt.warning_grip_share``.
     """
     a = problem.config.adapt
     dt = ref.xy.dtype
@@ -259,6 +260,11 @@ def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: si
         e_hat = feedback.open_space_warnings(e_hat, executed_clearance(problem, lap, dt), fb.e_th,
                                              a.warning_clearance,
                                              keep=feedback.crash_sample(lap.valid, lap.crashed))
+    if a.warning_grip_share > 0 and grip_mu is not None:   # far inside the tyres' grip: the tracker's
+        i = lap.i_min
+        demand = feedback.grip_demand(ref.speed[i], ref.curvature[i], ref.a_par[i], grip_mu.astype(dt))
+        e_hat = feedback.hold_warnings(e_hat, fb.e_th, demand < a.warning_grip_share,   # NaN: not held
+                                       keep=feedback.crash_sample(lap.valid, lap.crashed))
     blamed = feedback.blame(ref.a_par, e_hat, lap.i_min, lap.valid, fb,
                             max_region, crashed=lap.crashed, form=a.error_form,
                             utilisation=util if a.gate_by_utilisation else None,
@@ -376,7 +382,9 @@ def drive_and_learn(problem: RacelineProblem, state: LoopState, friction: Grid) 
     readings = tyre_readings(problem, lap, state.mpc_slip_mu.dtype)
     slip_mu, fitted = next_slip_mu(problem, readings, state.mpc_slip_mu)
     fb = g.feedback._replace(w_plus=g.feedback.w_plus * state.progress_scale)
-    learned = learn(problem, cmap, ref, lap, fb)
+    local, known, _ = patch_readings(problem, readings, slip_mu, fitted)
+    grip_mu = jnp.where(fitted, jnp.where(known, jnp.minimum(local, slip_mu), slip_mu), jnp.nan)
+    learned = learn(problem, cmap, ref, lap, fb, grip_mu)
     if pace < 1.0:   # a clean sighting lap shows the tyres, not the map's limits: nor its failures
         keep = sighting & ~lap.crashed
         learned = Learned(jax.tree_util.tree_map(lambda old, new: jnp.where(keep, old, new), cmap,
