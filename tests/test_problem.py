@@ -18,8 +18,9 @@ def test_derived_parameters_equal_the_config_defaults():
     assert P.mpc_config(c) == MPCConfig()
     assert P.mpc_weights(c) == MPCWeights()
     car = P.vehicle_params(c)
-    # the default plant is the ST car, whose tyres the MPC's model knows at mu = 1
-    ref = VehicleParams(slip_front=1.0 / c.sim.C_Sf, slip_rear=1.0 / c.sim.C_Sr)
+    # the default plant is the ST car, whose tyres the MPC's model knows at mu = 1, loaded by
+    # the planned acceleration at its centre-of-gravity height (sim.mpc_load_transfer)
+    ref = VehicleParams(slip_front=1.0 / c.sim.C_Sf, slip_rear=1.0 / c.sim.C_Sr, load_height=c.sim.h)
     for k in ref._fields:
         assert math.isclose(getattr(car, k), getattr(ref, k), rel_tol=1e-12), k
     assert math.isclose(car.wheelbase, c.vehicle.wheelbase, rel_tol=1e-12)
