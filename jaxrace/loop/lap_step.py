@@ -11,8 +11,8 @@ from jaxrace.constraint_map import ConstraintMap, lateral_scale_at, observed_ran
 from jaxrace.feedback import FeedbackParams
 from jaxrace.grid import Grid
 from jaxrace.loop.replan import replan
-from jaxrace.loop.tyres import (cap_to_friction, failure_nodes, floor_to_readings, next_slip_mu,
-                                patch_readings, slip_on, start_at_friction, tyre_readings)
+from jaxrace.loop.tyres import (cap_to_friction, failure_nodes, floor_to_readings, friction_read,
+                                next_slip_mu, slip_on, start_at_friction, tyre_readings)
 from jaxrace.plant import footprint_clearance
 from jaxrace.problem import (RacelineProblem, feedback_params, map_limits, mpc_weights, plant_params,
                              sim_settings, slip_at, vehicle_params, wide_dtype)
@@ -382,8 +382,8 @@ def drive_and_learn(problem: RacelineProblem, state: LoopState, friction: Grid) 
     readings = tyre_readings(problem, lap, state.mpc_slip_mu.dtype)
     slip_mu, fitted = next_slip_mu(problem, readings, state.mpc_slip_mu)
     fb = g.feedback._replace(w_plus=g.feedback.w_plus * state.progress_scale)
-    local, known, _ = patch_readings(problem, readings, slip_mu, fitted)
-    grip_mu = jnp.where(fitted, jnp.where(known, jnp.minimum(local, slip_mu), slip_mu), jnp.nan)
+    grip_mu = (friction_read(problem, readings, slip_mu, fitted)
+               if problem.config.adapt.warning_grip_share > 0 else None)
     learned = learn(problem, cmap, ref, lap, fb, grip_mu)
     if pace < 1.0:   # a clean sighting lap shows the tyres, not the map's limits: nor its failures
         keep = sighting & ~lap.crashed

@@ -50,6 +50,13 @@ def patch_readings(problem: RacelineProblem, readings, mu, fitted):
     return local, known, known & (local < problem.config.adapt.local_friction * mu)
 
 
+def friction_read(problem: RacelineProblem, readings, mu, fitted):
+    """(J,) the friction the tyres read at each sample: the lap's fit ``mu``, or the rolling
+    reading where it is known and lower (a patch); NaN everywhere if the lap gave no fit."""
+    local, known, _ = patch_readings(problem, readings, mu, fitted)
+    return jnp.where(fitted, jnp.where(known, jnp.minimum(local, mu), mu), jnp.nan)
+
+
 def cap_to_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
                     readings=None) -> ConstraintMap:
     """The map with no limit beyond the friction circle ``mu g`` of the identified tyres
