@@ -50,6 +50,7 @@ import jax.numpy as jnp
 from jaxrace.config import AdaptConfig as _A  # every default below is written once, there
 from jaxrace.grid import window_nodes
 from jaxrace.tyre_identification import observed_motion
+from jaxrace.vehicle import G
 
 
 class FeedbackParams(NamedTuple):
@@ -257,7 +258,7 @@ def open_space_warnings(e_hat, clearance, e_th, open_clearance, keep=None):
     return hold_warnings(e_hat, e_th, clearance >= open_clearance, keep)
 
 
-def grip_demand(speed, curvature, a_par, mu, g=9.81):
+def grip_demand(speed, curvature, a_par, mu, g=G):
     """(J,) share of the friction circle ``mu g`` a reference asks for: ``sqrt(a_par^2 +
     (v^2 kappa)^2) / (mu g)`` (speed [m/s], curvature [1/m], a_par [m/s^2], mu [-], each (J,))."""
     a_perp = speed * speed * curvature

@@ -256,15 +256,15 @@ def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: si
         s = problem.config.sim
         e_hat = feedback.footprint_error(jnp.asarray(lap.states, dt), e_hat, ref.xy, ref.heading,
                                          lap.i_min, s.lr, s.length, s.width)
+    crash = feedback.crash_sample(lap.valid, lap.crashed)
     if a.warning_clearance > 0:   # a warning in open space is the tracker's, not the grip's
         e_hat = feedback.open_space_warnings(e_hat, executed_clearance(problem, lap, dt), fb.e_th,
-                                             a.warning_clearance,
-                                             keep=feedback.crash_sample(lap.valid, lap.crashed))
+                                             a.warning_clearance, keep=crash)
     if a.warning_grip_share > 0 and grip_mu is not None:   # far inside the tyres' grip: the tracker's
         i = lap.i_min
         demand = feedback.grip_demand(ref.speed[i], ref.curvature[i], ref.a_par[i], grip_mu.astype(dt))
         e_hat = feedback.hold_warnings(e_hat, fb.e_th, demand < a.warning_grip_share,   # NaN: not held
-                                       keep=feedback.crash_sample(lap.valid, lap.crashed))
+                                       keep=crash)
     blamed = feedback.blame(ref.a_par, e_hat, lap.i_min, lap.valid, fb,
                             max_region, crashed=lap.crashed, form=a.error_form,
                             utilisation=util if a.gate_by_utilisation else None,
