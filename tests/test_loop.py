@@ -374,12 +374,13 @@ def test_friction_cap_puts_every_cell_inside_the_identified_friction_circle(setu
 
 
 @pytest.mark.parametrize("limits,split", [("ellipse", False), ("box", False), ("ellipse", True)])
-def test_friction_start_raises_the_unlowered_cells_to_a_share_of_the_circle(setup, limits, split):
+def test_friction_start_starts_the_corridor_at_a_share_of_the_circle(setup, limits, split):
     """``adapt.friction_start``: after the first fitted lap every corridor cell at or above
     the prior (M >= 1) grants ``friction_start`` of the circle mu g at its largest reach (the
     ellipse's larger semi-axis, the box's corner, each channel by its own semi-axis), cells
-    the blame lowered (M < 1) or already beyond keep M; on a later lap, without a fit, or
-    with the option off nothing changes."""
+    the blame lowered (M < 1) or already beyond keep M; where that share of the circle is
+    below the prior (mu 0.5) every corridor cell above it is lowered to it; on a later lap,
+    without a fit, or with the option off nothing changes."""
     from jaxrace.constraint_map import split_map
     track, config, problem, state = setup
     cfg = dataclasses.replace(config, vehicle=dataclasses.replace(config.vehicle, limits=limits),
@@ -405,6 +406,15 @@ def test_friction_start_raises_the_unlowered_cells_to_a_share_of_the_circle(setu
         assert raised.sum() > 10 and (~raised).sum() > 10
         np.testing.assert_allclose(after[raised] * reach, 0.9 * 1.1 * 9.81, rtol=1e-12)
         np.testing.assert_array_equal(after[~raised], before[~raised])
+    low = loop.start_at_friction(p, cmap, jnp.asarray(0.5), yes, yes)
+    low_channels = [np.asarray(low.M)] + ([np.asarray(low.M_perp)] if split else [])
+    for (before, _, reach), after in zip(channels, low_channels):
+        start = 0.9 * 0.5 * 9.81 / reach
+        assert start < 1.0
+        lowered = corridor & (before > start)
+        assert lowered.sum() > 10 and (corridor & (before < 1.0) & lowered).sum() > 0
+        np.testing.assert_allclose(after[lowered], start, rtol=1e-12)
+        np.testing.assert_array_equal(after[~lowered], before[~lowered])
     no = jnp.asarray(False)
     for args in ((mu, yes, no), (mu, no, yes)):
         np.testing.assert_array_equal(np.asarray(loop.start_at_friction(p, cmap, *args).M), M)

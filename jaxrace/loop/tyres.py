@@ -181,9 +181,11 @@ def _per_channel(problem: RacelineProblem, cmap: ConstraintMap, update, dtype) -
 def start_at_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
                       first) -> ConstraintMap:
     """After the lap that starts the map (``first``: ``loop.start_lap``, by default the run's
-    first lap without a crash), if it gave a fit, every cell of the corridor the blame left at
-    or above the prior (M >= 1) starts at ``adapt.friction_start`` of the identified friction
-    circle ``mu g`` where that is higher (each channel of a split map by its own semi-axis).
+    first lap without a crash), if it gave a fit, the corridor starts at ``adapt.friction_start``
+    of the identified friction circle ``mu g`` (each channel of a split map by its own
+    semi-axis): where that start is above the prior, every cell the blame left at or above
+    the prior (M >= 1) is raised to it (a cell already beyond keeps its M); where it is below
+    (low grip), every cell above it is lowered to it.
 
     Why: the progressive step raises M by a few per cent a lap (``w_plus``), so at high grip
     the loop was still 10 % above the OCP after 15 laps with every lap faster than the one
@@ -199,6 +201,9 @@ def start_at_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
 
     def raised(M, semi_axis):
         start = a.friction_start * mu * G / semi_axis
-        return jnp.where(go & (M >= 1.0), jnp.maximum(M, start), M)
+        # below the prior too: else at low grip the first plan after the start lap ran at the
+        # cap (the whole circle), not at friction_start of it; wall1 at mu 0.6 crashed there
+        up = jnp.where(M >= 1.0, jnp.maximum(M, start), M)
+        return jnp.where(go, jnp.where(start < 1.0, jnp.minimum(M, start), up), M)
 
     return _per_channel(problem, cmap, raised, mu.dtype)
