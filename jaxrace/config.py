@@ -42,7 +42,7 @@ _NONNEGATIVE = {
     "optimizer": {"popsize", "std_weight", "std_knot", "lambda_dist", "lambda_curv", "seed",
                   "polish_steps", "nlp_refine", "nlp_rounds"},
     "adapt": {"laps", "generations_per_lap", "polish_steps", "w_plus", "Q", "M_min",
-              "relative_progress", "explore"},
+              "relative_progress", "explore", "crash_variance"},
     "sim": {"q_pos", "q_head", "q_v", "r_da", "r_ddd", "r_a", "r_dd", "w_bound", "mpc_slip_mu", "mpc_slip_heading", "mpc_load_transfer", "disturbance_gain", "disturbance_lateral", "disturbance_yaw", "v_switch",
             "delay_steps", "noise_pos", "noise_heading", "noise_steer", "noise_speed"},
 }

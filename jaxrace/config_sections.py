@@ -136,6 +136,12 @@ class AdaptConfig:
       R: measurement-noise variance of the map update.
       Q: process-noise variance added at each update.
       V0: initial variance of every cell.
+      crash_variance: on a lap that crashed, every cell a conservative error of that lap
+        reaches has its variance raised to at least this before the update (0: off, the
+        paper). Why: each update shrinks V (``V+ = (1 - K) V + Q``), so by lap 10 the gain
+        ``V / (V + R)`` is about 0.1 and a crash lowers a cell by about 0.05: with a map a
+        little too optimistic the loop crashed at the same corner lap after lap while its
+        plan got faster. A crash says the map there was wrong, whatever confidence it had.
       radius: cells within this distance [m] of a blame-region point are updated.
       M_min, M_max: bounds of the scale factors.
       max_region: longest blame region [m] (caps regions when a_par rarely changes sign).
@@ -245,6 +251,8 @@ class AdaptConfig:
         this share of the friction circle the tyres read there (``feedback.grip_demand`` over
         the lap's tyre fit, or the patch reading where one is lower) is the tracker's, not the
         grip's: its error is held just below ``e_th`` (0: off; needs ``identify_slip``).
+        Not the default: 0.7 took wall1 1.2 points closer to the OCP at high grip, but kidney
+        (the README's first command) then crashed on laps 8-10, and 0.5 on lap 10.
       steer_reserve: the closed loop plans with this ``vehicle.steer_reserve`` [rad], whose
         docstring says why (``problem.loop_config``; the static optimiser keeps the
         vehicle's, 0 by default, and ``--set vehicle.steer_reserve`` does not reach the
@@ -274,6 +282,7 @@ class AdaptConfig:
     R: float = 0.05
     Q: float = 0.001
     V0: float = 0.1
+    crash_variance: float = 0.0
     radius: float = 0.5
     M_min: float = 0.1
     M_max: float = 2.0

@@ -70,6 +70,9 @@ class FeedbackParams(NamedTuple):
         (1: relative steps, "use x % more of what you used"; 0: the paper's additive
         step). A cell lowered to 0.2 after a failure then creeps back at a fifth of the
         speed, instead of crossing its true limit again a few laps later.
+      V_crash: the variance of every cell with a conservative error is raised to at least
+        this before the update (``adapt.crash_variance``; ``learn`` sets it on crashed laps
+        only; 0: off).
     """
 
     e_th: float = _A.e_th
@@ -81,6 +84,7 @@ class FeedbackParams(NamedTuple):
     M_max: float = _A.M_max
     e_max: float = _A.e_max
     relative: float = _A.relative_progress
+    V_crash: float = _A.crash_variance
 
 
 class BlameResult(NamedTuple):
@@ -408,7 +412,7 @@ def map_update(M, V, origin, resolution, points, error, measured, radius, params
       points: (K,) x 2 reference positions the errors belong to [m].
       error: (K,) modulated error per point; measured: (K,) bool.
       radius: cells whose node lies within this distance [m] of a measured point are updated.
-      params: FeedbackParams (R, Q, M_min, M_max used).
+      params: FeedbackParams (R, Q, M_min, M_max, V_crash used).
       halfwidth: static window half-width in cells, ``window_halfwidth(radius, resolution)``.
       extra_negative: optional (e_neg, has_neg) (NX, NY) conservative errors from
         elsewhere (``corridor_errors``), merged by the same most-negative rule.
@@ -433,6 +437,7 @@ def map_update(M, V, origin, resolution, points, error, measured, radius, params
         has_neg = has_neg | has_extra
         updated = updated | has_extra
     e_cell = jnp.where(has_neg, neg_min, pos_sum / jnp.maximum(pos_cnt, 1.0))
+    V = jnp.where(has_neg, jnp.maximum(V, params.V_crash), V)             # a failure resets confidence
     gain = V / (V + params.R)                                             # K = V / (V + R)
     step = gain * e_cell * jnp.where(e_cell > 0, jnp.maximum(M, 0.0) ** params.relative, 1.0)
     M_new = jnp.clip(M + step, params.M_min, params.M_max)                # M+ = M- + K e (M^r if e > 0)

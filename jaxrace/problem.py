@@ -69,7 +69,7 @@ def feedback_params(config: Config) -> FeedbackParams:
     a = config.adapt
     return FeedbackParams(e_th=a.e_th, w_plus=a.w_plus, w_minus=a.w_minus, R=a.R, Q=a.Q,
                           M_min=a.M_min, M_max=a.M_max, e_max=a.e_max,
-                          relative=a.relative_progress)
+                          relative=a.relative_progress, V_crash=a.crash_variance)
 
 
 def speed_limits(config: Config) -> Limits:
@@ -360,7 +360,7 @@ TRACE_FREE_KEYS = {
     "optimizer": ("generations", "seed", "polish_steps", "block", "nlp_refine", "nlp_rounds",
                   "nlp_per_span"),
     "adapt": ("laps", "scenario", "explore", "e_th", "w_plus", "w_minus", "R", "Q", "M_min",
-              "M_max", "e_max", "relative_progress", "failure_backoff"),
+              "M_max", "e_max", "relative_progress", "failure_backoff", "crash_variance"),
 }
 
 

@@ -87,18 +87,23 @@ def test_blame_matches_reference(form):
     np.testing.assert_array_equal(res.measured, meas)
 
 
-def test_map_update_kalman_equations():
+@pytest.mark.parametrize("V_crash", [0.0, 0.1, 0.5])
+def test_map_update_kalman_equations(V_crash):
+    """The update cell by cell against the literal equations; ``V_crash`` (a crashed lap's
+    ``adapt.crash_variance``) raises the prior variance of the cells with a conservative
+    error to at least itself (0.1 < V: no change), and only theirs."""
     nx, ny, res = 12, 10, 0.25
     origin = np.array([-1.0, -0.5])
     M = np.ones((nx, ny))
     V = np.full((nx, ny), 0.2)
     pts = np.array([[0.3, 0.4], [0.9, 0.6]])
     err = np.array([-0.5, 0.2])
-    p = fb.FeedbackParams(R=0.1, Q=0.01, M_min=0.1, M_max=2.0)
+    p = fb.FeedbackParams(R=0.1, Q=0.01, M_min=0.1, M_max=2.0, V_crash=V_crash)
     radius = 0.3
     M1, V1, upd, _ = fb.map_update(M, V, origin, res, pts, err, np.array([True, True]), radius, p,
                                 fb.window_halfwidth(radius, res))
     # literal per-cell reference
+    n_neg = 0
     for ix in range(nx):
         for iy in range(ny):
             node = origin + res * np.array([ix, iy])
@@ -108,10 +113,12 @@ def test_map_update_kalman_equations():
                 continue
             neg = [h for h in hits if h < 0]
             e = min(neg) if neg else np.mean(hits)
-            gain = 0.2 / (0.2 + 0.1)
+            prior = max(0.2, V_crash) if neg else 0.2
+            gain = prior / (prior + 0.1)
             assert M1[ix, iy] == pytest.approx(np.clip(1.0 + gain * e, 0.1, 2.0), abs=1e-12)
-            assert V1[ix, iy] == pytest.approx((1 - gain) * 0.2 + 0.01, abs=1e-12)
-    assert upd.sum() > 4
+            assert V1[ix, iy] == pytest.approx((1 - gain) * prior + 0.01, abs=1e-12)
+            n_neg += bool(neg)
+    assert upd.sum() > 4 and 0 < n_neg < upd.sum()
 
 
 def test_repeated_updates_converge_variance():

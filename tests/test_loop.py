@@ -249,6 +249,36 @@ def synthetic_lap(ref, fail_at=None, e_ok=0.02, e_fail=0.3):
                      spun=jnp.asarray(False))
 
 
+def test_crash_variance_acts_on_a_crashed_lap_only(setup):
+    """``adapt.crash_variance``: on a confident map (V = 0.01), a lap that crashed lowers the
+    failure's cells with the prior variance raised to it (a larger step than without it), and
+    a lap whose failure is a warning (no crash) learns exactly what it learns without it."""
+    from jaxrace.constraint_map import scale_at
+    track, config, problem, state = setup
+    cmap = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), problem.cmap)
+    cmap = cmap._replace(V=jnp.full(cmap.V.shape, 0.01))
+    ref, part = stadium_lap()
+    k = int(np.flatnonzero(part == 1)[-5])                # late in a braking zone
+    warned = synthetic_lap(ref, k)
+    crashed = warned._replace(crashed=jnp.asarray(True), crash_index=jnp.asarray(k),
+                              valid=jnp.arange(ref.xy.shape[0]) <= k)
+    fb0 = loop.loop_gains(config).feedback._replace(V_crash=0.0)
+    fb1 = fb0._replace(V_crash=0.1)
+    M = lambda learned: np.asarray(learned.cmap.M)   # noqa: E731
+    same = [M(loop.learn(problem, cmap, ref, warned, f)) for f in (fb0, fb1)]
+    np.testing.assert_array_equal(same[0], same[1])
+    off, on = (loop.learn(problem, cmap, ref, crashed, f) for f in (fb0, fb1))
+    M0 = np.asarray(cmap.M)
+    d_off, d_on = M(off) - M0, M(on) - M0
+    neg = d_off < 0                                      # the cells a conservative error reached
+    assert neg.sum() > 0 and float(scale_at(off.cmap, ref.xy[k])) < 1.0
+    R = float(fb0.R)
+    # the same conservative error e < 0 in both: the steps are K e with K = V / (V + R)
+    np.testing.assert_allclose(d_on[neg], d_off[neg] * (0.1 / (0.1 + R)) / (0.01 / (0.01 + R)),
+                               rtol=1e-9)
+    np.testing.assert_array_equal(d_on[~neg], d_off[~neg])
+
+
 @pytest.mark.parametrize("limits", ["ellipse", "box"])
 def test_split_blame_changes_only_the_channel_whose_limit_was_active(setup, limits):
     """Split map (``limit_map = "split"``): a failure in a turn past its apex (blame region:
