@@ -195,6 +195,34 @@ def test_steady_state_yaw_rate_and_slip_match_linear_bicycle_formula():
     assert float(xp[5]) < r_ss
 
 
+@pytest.mark.parametrize("mu", [1.1, 0.6])
+def test_braking_st_car_loses_straight_line_stability_at_the_bicycle_critical_speed(mu):
+    """Under braking the load moves forward: the linear-tyre ST car oversteers once
+    ``C_r lr < C_f lf`` (per-axle stiffness ``mu C_S Fz``, ``Fz_f = m (g lr - a h) / L``,
+    ``Fz_r = m (g lf + a h) / L``) and is unstable in yaw above the bicycle model's critical
+    speed ``v_c^2 = C_f C_r L^2 / (m (C_f lf - C_r lr))``. The sign of the largest real
+    eigenvalue of the (yaw rate, slip) Jacobian of ``st_dynamics`` flips there. Why it
+    matters: f1tenth_gym's car braking at 5 m/s^2 is unstable above 7.3 m/s at mu 1.1
+    (benchmarks/README.md), which the kinematic MPC does not model."""
+    L, m = P.lf + P.lr, P.m
+
+    def growth(v, a):
+        def f(z):
+            return st_dynamics(jnp.array([0.0, 0.0, 0.0, v, 0.0, z[0], z[1]]), jnp.array([0.0, a]),
+                               mu, P)[5:7]
+        return float(np.max(np.linalg.eigvals(np.asarray(jax.jacfwd(f)(jnp.zeros(2)))).real))
+
+    for a in (-3.0, -5.0, -8.0):
+        C_f = mu * P.C_Sf * m * (G * P.lr - a * P.h) / L
+        C_r = mu * P.C_Sr * m * (G * P.lf + a * P.h) / L
+        assert C_f * P.lf > C_r * P.lr                  # oversteer under this braking
+        v_c = math.sqrt(C_f * C_r * L * L / (m * (C_f * P.lf - C_r * P.lr)))
+        assert growth(0.999 * v_c, a) < 0 < growth(1.001 * v_c, a)
+    # coasting, the car understeers: stable at any speed
+    C_f, C_r = P.C_Sf * G * P.lr, P.C_Sr * G * P.lf
+    assert C_f * P.lf < C_r * P.lr and growth(20.0, 0.0) < 0
+
+
 def _linear_bicycle_steady_state(v, r, p=P, mu=None):
     """Steering and body slip of the linear bicycle in steady cornering at CoG speed v and yaw
     rate r (a = 0): delta = L r / v + K v r, beta = r (lr / v - v / (mu C_Sr g))."""
