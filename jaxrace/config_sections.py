@@ -142,6 +142,10 @@ class AdaptConfig:
         ``V / (V + R)`` is about 0.1 and a crash lowers a cell by about 0.05: with a map a
         little too optimistic the loop crashed at the same corner lap after lap while its
         plan got faster. A crash says the map there was wrong, whatever confidence it had.
+        0.1 (default, V0): the five maps x four scenarios x 3 seeds crash only with JFR's
+        patches, where it changed no crash count (+14.1 -> +12.8 %); with the split map
+        (par_share 0.85) f1_aut at medium grip crashed 4 times instead of 9, and kidney on
+        a 6 x 7 ellipse ran laps 9-10 clean instead of crashing on all of 2-10.
       radius: cells within this distance [m] of a blame-region point are updated.
       M_min, M_max: bounds of the scale factors.
       max_region: longest blame region [m] (caps regions when a_par rarely changes sign).
@@ -282,7 +286,7 @@ class AdaptConfig:
     R: float = 0.05
     Q: float = 0.001
     V0: float = 0.1
-    crash_variance: float = 0.0
+    crash_variance: float = 0.1
     radius: float = 0.5
     M_min: float = 0.1
     M_max: float = 2.0

@@ -71,8 +71,8 @@ class FeedbackParams(NamedTuple):
         step). A cell lowered to 0.2 after a failure then creeps back at a fifth of the
         speed, instead of crossing its true limit again a few laps later.
       V_crash: the variance of every cell with a conservative error is raised to at least
-        this before the update (``adapt.crash_variance``; ``learn`` sets it on crashed laps
-        only; 0: off).
+        this before the update (``adapt.crash_variance``; ``loop.learn`` sets it to 0 on a
+        lap that did not crash; 0: off).
     """
 
     e_th: float = _A.e_th

@@ -340,16 +340,22 @@ def test_the_loop_fits_the_mpc_tyres_to_the_lap_it_drove(setup, mu):
     assert laps[0].mpc_slip_mu == pytest.approx(config.sim.mpc_slip_mu)
     assert float(new.mpc_slip_mu) == pytest.approx(mu, rel=0.06)
     # adapt.friction_start (default 0.8): after this clean first lap no unlowered cell grants
-    # less than that share of the fitted circle, and none more than the circle (the cap)
+    # less than that share of the fitted circle where it is above the prior (mu 1.1), no
+    # corridor cell more than it where it is below (mu 0.8), and none more than the circle
     assert not laps[0].crashed and config.adapt.friction_start == 0.8
     cmap = loop.state_map(problem, new)
     A, B = float(cmap.a_par_nominal), float(cmap.a_perp_nominal)
     reach = max(A, B) if problem.combined else np.hypot(A, B)
     circle = float(new.mpc_slip_mu) * 9.81 / reach
     M = np.asarray(new.M)
-    kept = (M >= 1.0) & np.asarray(problem.geometry.node_in_corridor)
-    assert kept.sum() > 100
-    assert M[kept].min() >= max(1.0, 0.8 * circle) * (1 - 1e-9)
+    corridor = np.asarray(problem.geometry.node_in_corridor)
+    if 0.8 * circle >= 1.0:
+        kept = (M >= 1.0) & corridor
+        assert kept.sum() > 100
+        assert M[kept].min() >= 0.8 * circle * (1 - 1e-9)
+    else:
+        assert M[corridor].max() <= 0.8 * circle * (1 + 1e-9)
+        assert np.isclose(M[corridor], 0.8 * circle, rtol=1e-9).sum() > 100
     assert M.max() <= circle * (1 + 1e-9)
 
 
