@@ -237,11 +237,11 @@ def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: si
     """Blame regions + Kalman map update from one executed lap (paper Sec. III-D).
 
     ``fb.w_plus`` includes the progress scale; ``fb.V_crash`` acts on a crashed lap only.
-    ``failed`` is True where any
-    executed sample got a conservative (negative) modulated error, i.e. it reached
-    ``e_th`` or ended the lap in a crash. A split map updates each channel with its weight
-    of every sample's error (``feedback.channel_weights``). ``grip_mu`` (J,): the tyres'
-    friction read at each sample (NaN: unknown), for ``adapt.warning_grip_share``.
+    ``failed`` is True where any executed sample got a conservative (negative) modulated
+    error, i.e. it reached ``e_th`` or ended the lap in a crash. A split map updates each
+    channel with its weight of every sample's error (``feedback.channel_weights``).
+    ``grip_mu`` (J,): the tyres' friction read at each sample (NaN: unknown), for
+    ``adapt.warning_grip_share``.
     """
     a, dt, k = problem.config.adapt, ref.xy.dtype, ref.xy.shape[0]
     fb = fb._replace(V_crash=jnp.where(lap.crashed, fb.V_crash, 0.0))   # only a crash resets V

@@ -199,11 +199,11 @@ def start_at_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
         return cmap
     go = first & fitted & problem.geometry.node_in_corridor   # the cells a raceline can reach
 
-    def raised(M, semi_axis):
+    def started(M, semi_axis):
         start = a.friction_start * mu * G / semi_axis
         # below the prior too: else at low grip the first plan after the start lap ran at the
         # cap (the whole circle), not at friction_start of it; wall1 at mu 0.6 crashed there
         up = jnp.where(M >= 1.0, jnp.maximum(M, start), M)
         return jnp.where(go, jnp.where(start < 1.0, jnp.minimum(M, start), up), M)
 
-    return _per_channel(problem, cmap, raised, mu.dtype)
+    return _per_channel(problem, cmap, started, mu.dtype)
