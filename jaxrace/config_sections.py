@@ -255,11 +255,9 @@ class AdaptConfig:
         this share of the friction circle the tyres read there (``feedback.grip_demand`` over
         the lap's tyre fit, or the patch reading where one is lower) is the tracker's, not the
         grip's: its error is held just below ``e_th`` (0: off; needs ``identify_slip``).
-        0.45 (default; 5 maps x 4 scenarios x 3 seeds x 15 laps, against 0): as close to the
-        OCP or closer in all 20 rows (f1_aut's patches 0.6 points, wall1's 0.4, levine's 2.1,
-        JFR's 1.6), the same 5 crashes; kidney (the README's first command) 10 laps clean.
-        0.7 took wall1 1.2 points closer at high grip, but kidney crashed on laps 8-10 (0.5:
-        on lap 10): its warnings at 0.6-0.7 of the circle come before its crash.
+        0.45 (default; 5 maps x 4 scenarios x 3 seeds x 15 laps): as close to the OCP or
+        closer in all 20 rows (the patches 0.4-2.1 points), the same 5 crashes. At 0.7 (0.5)
+        kidney crashed on laps 8-10 (10): its warnings at 0.6-0.7 of the circle warn truly.
       steer_reserve: the closed loop plans with this ``vehicle.steer_reserve`` [rad], whose
         docstring says why (``problem.loop_config``; the static optimiser keeps the
         vehicle's, 0 by default, and ``--set vehicle.steer_reserve`` does not reach the
