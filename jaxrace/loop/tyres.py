@@ -190,7 +190,8 @@ def start_at_friction(problem: RacelineProblem, cmap: ConstraintMap, mu, fitted,
     Why: the progressive step raises M by a few per cent a lap (``w_plus``), so at high grip
     the loop was still 10 % above the OCP after 15 laps with every lap faster than the one
     before; the tyres were read within 1-2 % on the first lap. Cells the first lap's
-    failures lowered keep their value, and the blame goes on from the new start. A first lap
+    failures lowered keep their value (at low grip, or the start where that is lower), and
+    the blame goes on from the new start. A first lap
     that crashed says the grip is not the uniform circle the fit reads (two patches: the start
     raised the second, unseen patch; a 0.9 start took the crashes from 27 to 40 in 150 laps),
     so the start waits for a lap without one (``adapt.start_on``)."""
