@@ -19,12 +19,14 @@ class ProgressPrinter:
         self.first_block_s = None
 
     def __call__(self, progress) -> bool:
-        from jaxrace.problem import terms
+        from jaxrace.dense_check import dense_check
 
         g = int(progress.state.generation)
         if self.first_block_s is None:  # the first block includes compiling it
             self.first_block_s = time.perf_counter() - self.t0
-        t = terms(self.problem, progress.best_x, self.cmap)
+        # the terms at the optimiser's samples from the dense check's program, which every
+        # run compiles anyway (a program of their own cost a cold run 1.0-1.4 s)
+        t = dense_check(self.problem, progress.best_x, self.cmap).terms
         rate = g / max(time.perf_counter() - self.t0, 1e-9)
         frac = min(g / max(self.total, 1), 1.0)
         bar = "#" * int(24 * frac) + "-" * (24 - int(24 * frac))

@@ -160,3 +160,27 @@ def test_polish_to_dense_check_repairs_what_happens_between_samples(oval_run, vi
     assert after.feasible, after.violations
     assert after.max_curvature <= config.vehicle.kappa_max * (1 + optimize.CURVATURE_TOL)
     assert after.min_clearance >= config.vehicle.margin - optimize.CLEARANCE_TOL
+
+
+def test_progress_line_reports_the_objective_terms_of_the_best(oval_run):
+    """The progress line reads the terms from the dense check's program (no program of its
+    own): its lap and penalty are ``problem.terms`` of the best so far."""
+    import io as _io
+    import re
+
+    from jaxrace import cmaes
+    from jaxrace.run_callbacks import ProgressPrinter
+
+    _, problem, result, _, _ = oval_run
+    x = np.asarray(result.cma_state.mean, float).copy()
+    x[: problem.spec.n_control] += 1.0   # shifted into the walls: a penalty to compare
+    expect = terms(problem, x)
+    stream = _io.StringIO()
+    printer = ProgressPrinter(problem, problem.cmap, 40, stream=stream)
+    state = result.cma_state._replace(generation=np.asarray(20))
+    printer(cmaes.Progress(0, problem.popsize, state, np.zeros(20), x, expect["cost"], 20))
+    lap, penalty = map(float, re.search(r"lap\s+([\d.]+) s\s+penalty\s+(\S+)",
+                                        stream.getvalue()).groups())
+    assert "gen    20/40" in stream.getvalue() and expect["cost"] - expect["T"] > 1e-6
+    assert lap == pytest.approx(expect["T"], abs=5e-4)
+    assert penalty == pytest.approx(expect["cost"] - expect["T"], rel=1e-2, abs=1e-12)

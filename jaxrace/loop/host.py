@@ -200,11 +200,10 @@ def adapt(problem: RacelineProblem, friction: Grid, *, laps: int | None = None, 
 def final_raceline(result: AdaptResult):
     """The final adapted raceline as an ``optimize.RacelineResult``, dense-checked on the learnt map."""
     from jaxrace.optimize import RacelineResult, dense_check
-    from jaxrace.problem import terms
 
     problem, cmap = result.problem, result.constraint_map
     check = dense_check(problem, result.theta, cmap)
-    t = terms(problem, result.theta, cmap)
+    t = check.terms     # the objective's terms at the optimiser's samples
     return RacelineResult(
         theta=result.theta, spec=problem.spec, lap_time=check.lap_time, check=check,
         cost=t["cost"], phi_dist=t["phi_dist"], phi_curv=t["phi_curv"],
