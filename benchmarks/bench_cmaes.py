@@ -182,12 +182,18 @@ def raceline_generations(generations: int = 1000, popsize: int = 64, n_samples: 
         jax.block_until_ready(many(X, args))
         runs.append(time.perf_counter() - t)
     objective_only = min(runs)
+    # pycma's ask/tell at the same dimension and popsize (sphere), for scale
+    g_ref = max(generations // 10, 20)
+    pycma_s = min(interleaved(dict(pycma=pycma_loop(n, popsize, g_ref)), REPEATS).values())
     row = dict(track="kidney", dimension=n, popsize=popsize, n_samples=n_samples,
                generations=generations, compile_and_first_s=full_first, run_s=full,
-               objective_only_s=objective_only, update_only_s=update_only)
+               objective_only_s=objective_only, update_only_s=update_only,
+               pycma_update_ms_per_gen=pycma_s / g_ref * 1e3)
     print(f"raceline: {generations} generations at popsize {popsize} x {n_samples} samples "
           f"(dimension {n}): {full:.2f} s after compile (objective alone {objective_only:.2f} s, "
-          f"CMA-ES update alone {update_only:.2f} s; compile + first {full_first:.1f} s)")
+          f"CMA-ES update alone {update_only:.2f} s; compile + first {full_first:.1f} s); "
+          f"pycma's update alone at the same dimension {pycma_s / g_ref * 1e3:.2f} ms/gen "
+          f"({pycma_s / g_ref * generations:.2f} s per {generations} generations)")
     return row
 
 
