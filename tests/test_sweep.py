@@ -367,3 +367,29 @@ def test_plant_margin_oracle_is_the_ocp_with_half_the_cars_width():
     assert strict["lap_time_s"] < solve(track, fr, config, step=0.4)["lap_time_s"]
     with pytest.raises(SweepError, match="oracle_margin"):
         SweepSpec(oracle_margin="tight").validate()
+
+
+def test_a_sweep_plans_each_track_at_its_own_resolution_unless_told(tmp_path):
+    """Without --n-control, n_control in the file, a base config or an optimizer.n_control /
+    n_samples override, every track gets suggest_resolution's count: one control point per
+    2 m of lap or per 30 deg of turning, 35 samples each (at least 1000)."""
+    from jaxrace.sweep.spec import Setting, cell_config
+
+    kidney = Track.load("kidney")
+    spec = build_spec(None, tracks=["kidney"])
+    assert spec.n_control_auto
+    cfg = cell_config(spec, kidney, Setting("default", {}), 0, "high")
+    ds = np.diff(np.asarray(kidney.s), append=float(kidney.length))
+    turning = np.degrees(np.sum(np.abs(np.asarray(kidney.curvature)) * ds))
+    expect = max(16, round(float(kidney.length) / 2.0), round(turning / 30.0))
+    assert cfg.optimizer.n_control == expect != 24
+    assert cfg.optimizer.n_samples == max(1000, math.ceil(35 * expect / 100) * 100)
+    told = [build_spec(None, n_control=20), build_spec(None, set_items=["optimizer.n_control=20"]),
+            build_spec(None, set_items=["optimizer.n_samples=300"]),
+            build_spec({"n_control": 20, "source": "s.toml"})]
+    assert not any(s.n_control_auto for s in told)
+    assert [s.config.optimizer.n_control for s in told] == [20, 20, 24, 20]
+    (tmp_path / "base.toml").write_text(config_mod.dumps(load(None, {"optimizer": {"n_control": 18}})))
+    based = build_spec(None, config_path=str(tmp_path / "base.toml"))
+    assert not based.n_control_auto and based.config.optimizer.n_control == 18
+    assert build_spec(None, n_control="auto").n_control_auto

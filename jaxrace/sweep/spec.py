@@ -8,7 +8,7 @@ A sweep file (``jaxrace sweep --sweep FILE``; every key optional, CLI flags over
     seeds = 3                   # seed k runs with optimizer.seed + k
     laps = 10                   # default: adapt.laps
     config = "base.toml"        # base config (relative to this file)
-    n_control = "auto"          # or an integer
+    n_control = "auto"          # or an integer (default "auto", see build_spec)
     oracle = true               # minimum-time OCP per (track, scenario)
     oracle_step = 0.2           # its node spacing [m]
     oracle_walls = "widths"     # or "sdf"
@@ -252,25 +252,37 @@ def read_sweep_file(path) -> dict:
     return data
 
 
+#: ``[set]`` / ``--set`` keys that fix the resolution (a sweep is then not ``n_control`` auto).
+RESOLUTION_KEYS = frozenset({"optimizer.n_control", "optimizer.n_samples"})
+
+
 def build_spec(file_data: dict | None = None, *, tracks=None, scenarios=None, seeds=None,
                laps=None, config_path=None, set_items=(), grid_items=(), n_control=None,
                oracle=None, oracle_margin=None, source: str = "sweep") -> SweepSpec:
     """SweepSpec from a sweep file's table (``read_sweep_file``) and CLI-style overrides
     (``set_items``: ``["SECTION.KEY=VALUE"]`` after the file's [set]; ``grid_items``:
-    ``["SECTION.KEY=V1,V2"]`` replacing the file's axis of that key)."""
+    ``["SECTION.KEY=V1,V2"]`` replacing the file's axis of that key).
+
+    ``n_control`` is "auto" (``problem.suggest_resolution`` per track) unless it is given
+    (here or in the file), a base config is, or ``RESOLUTION_KEYS`` are set."""
     data = dict(file_data or {})
     source = data.get("source", source)
     flat = dict(data.get("set", {}))
     for key, value in flatten(config_mod.parse_overrides(list(set_items))).items():
         flat[key] = value
     n_control = data.get("n_control") if n_control is None else n_control
+    cfg_path = config_path if config_path is not None else data.get("config")
+    if n_control is None and cfg_path is None and not RESOLUTION_KEYS & set(flat):
+        # each track at its own resolution: the config's 24 points on the shared maps left
+        # the loop 0.1-5.7 points further from the OCP in 17 of 20 rows (JFR_racingv5 at
+        # high grip +3.5 % at 24 points, -0.6 % at its 57; benchmarks/README.md)
+        n_control = "auto"
     auto = n_control == "auto"
     if n_control is not None and not auto:
         try:
             flat["optimizer.n_control"] = int(n_control)
         except (TypeError, ValueError):
             raise SweepError(f"{source}: n_control must be an integer or 'auto', got {n_control!r}") from None
-    cfg_path = config_path if config_path is not None else data.get("config")
     try:
         config = config_mod.load(cfg_path, _nest(flat, source) if flat else None)
     except SweepError:
