@@ -386,9 +386,11 @@ def test_a_sweep_plans_each_track_at_its_own_resolution_unless_told(tmp_path):
     assert cfg.optimizer.n_samples == max(1000, math.ceil(35 * expect / 100) * 100)
     told = [build_spec(None, n_control=20), build_spec(None, set_items=["optimizer.n_control=20"]),
             build_spec(None, set_items=["optimizer.n_samples=300"]),
-            build_spec({"n_control": 20, "source": "s.toml"})]
+            build_spec({"n_control": 20, "source": "s.toml"}),
+            build_spec(None, grid_items=["optimizer.n_control=16,20"]),
+            build_spec({"grid": {"optimizer.n_samples": [500, 800]}, "source": "s.toml"})]
     assert not any(s.n_control_auto for s in told)
-    assert [s.config.optimizer.n_control for s in told] == [20, 20, 24, 20]
+    assert [s.config.optimizer.n_control for s in told] == [20, 20, 24, 20, 24, 24]
     (tmp_path / "base.toml").write_text(config_mod.dumps(load(None, {"optimizer": {"n_control": 18}})))
     based = build_spec(None, config_path=str(tmp_path / "base.toml"))
     assert not based.n_control_auto and based.config.optimizer.n_control == 18

@@ -252,7 +252,8 @@ def read_sweep_file(path) -> dict:
     return data
 
 
-#: ``[set]`` / ``--set`` keys that fix the resolution (a sweep is then not ``n_control`` auto).
+#: ``[set]`` / ``--set`` / grid keys that fix the resolution (a sweep is then not ``n_control``
+#: auto: an axis over n_control would otherwise keep the auto count's samples).
 RESOLUTION_KEYS = frozenset({"optimizer.n_control", "optimizer.n_samples"})
 
 
@@ -264,7 +265,7 @@ def build_spec(file_data: dict | None = None, *, tracks=None, scenarios=None, se
     ``["SECTION.KEY=V1,V2"]`` replacing the file's axis of that key).
 
     ``n_control`` is "auto" (``problem.suggest_resolution`` per track) unless it is given
-    (here or in the file), a base config is, or ``RESOLUTION_KEYS`` are set."""
+    (here or in the file), a base config is, or ``RESOLUTION_KEYS`` are set or gridded."""
     data = dict(file_data or {})
     source = data.get("source", source)
     flat = dict(data.get("set", {}))
@@ -272,7 +273,8 @@ def build_spec(file_data: dict | None = None, *, tracks=None, scenarios=None, se
         flat[key] = value
     n_control = data.get("n_control") if n_control is None else n_control
     cfg_path = config_path if config_path is not None else data.get("config")
-    if n_control is None and cfg_path is None and not RESOLUTION_KEYS & set(flat):
+    axes = set(data.get("grid", {})) | {str(item).partition("=")[0] for item in grid_items}
+    if n_control is None and cfg_path is None and not RESOLUTION_KEYS & (set(flat) | axes):
         # each track at its own resolution: the config's 24 points on the shared maps left
         # the loop 0.1-5.7 points further from the OCP in 17 of 20 rows (JFR_racingv5 at
         # high grip +3.5 % at 24 points, -0.6 % at its 57; benchmarks/README.md)
