@@ -138,14 +138,9 @@ class AdaptConfig:
       V0: initial variance of every cell.
       crash_variance: on a lap that crashed, every cell a conservative error of that lap
         reaches has its variance raised to at least this before the update (0: off, the
-        paper). Why: each update shrinks V (``V+ = (1 - K) V + Q``), so by lap 10 the gain
-        ``V / (V + R)`` is about 0.1 and a crash lowers a cell by about 0.05: with a map a
-        little too optimistic the loop crashed at the same corner lap after lap while its
-        plan got faster. A crash says the map there was wrong, whatever confidence it had.
-        0.1 (default, V0): the five maps x four scenarios x 3 seeds crash only with JFR's
-        patches, where it changed no crash count (+14.1 -> +12.8 %); with the split map
-        (par_share 0.85) f1_aut at medium grip crashed 4 times instead of 9, and kidney on
-        a 6 x 7 ellipse ran laps 9-10 clean instead of crashing on all of 2-10.
+        paper). Each update shrinks V, so by lap 10 a crash lowered a cell by about 0.05 and
+        the loop crashed at one corner lap after lap: a crash says the map there was wrong,
+        whatever its confidence. 0.1 (default, V0): f1_aut medium (split map) 4 crashes, not 9.
       radius: cells within this distance [m] of a blame-region point are updated.
       M_min, M_max: bounds of the scale factors.
       max_region: longest blame region [m] (caps regions when a_par rarely changes sign).
@@ -166,11 +161,8 @@ class AdaptConfig:
         the nominal limits corners where braking and turning overlap fail without any
         tracking-error warning on the lap before; with the ellipse the error rises first.
       failure_backoff: after a lap that crashed or reached ``e_th`` anywhere, the gain of
-        all later progressive steps is multiplied by this (1: off, the default). On the
-        kinematic plant (no warning before a crash) it was 0.5: lowering only the corner that
-        failed let the next one cross a lap later, and medium grip crashed on alternate laps.
-        On the ST car with the identified tyres it only froze the map: at mu 0.9 f1_aut
-        gained 4.2 % with it and 9.0 % without, no crash either way.
+        all later progressive steps is multiplied by this (1: off, the default; 0.5 on the
+        kinematic plant; on the ST car at mu 0.9 it froze the map: f1_aut 4.2 % against 9.0 %).
       explore: the planner optimises on ``M + explore sqrt(V)`` (optimism where unsure).
       limit_map: "single" (the paper: one scale factor M per cell scales both limits) or
         "split" (a longitudinal M and a lateral M_perp per cell, each with its variance;
@@ -273,6 +265,13 @@ class AdaptConfig:
         (default; 5 maps x 4 scenarios x 3 seeds x 15 laps): 17 crashes in 900 laps, and on
         the seeds both ran 12 in 600 instead of 41 at 1 (most of those in laps 1-2, the static
         line at mu 0.6 or in a mu 0.22 patch); 0.5: 26 in 900 (benchmarks/README.md).
+      repeat_drop: a warning is held (``loop.held_warnings.hold_repeated``) where the map was
+        lowered by this share since the first warning near it and the error stayed as large
+        (within -0.01..+0.03 m): lowering buys lap time there, not tracking. 0: off (every
+        warning lowers the map; on wall1 at mu 0.9 one 0.106 m warning 5 cm from a wall took
+        200 cells down by up to 9 % a lap, to M 0.40 by lap 15, the error the same). 0.1 on
+        f1_aut and wall1 x high/medium/low x 3 seeds: 0.2-0.5 points closer on wall1 and f1_aut
+        medium, but f1_aut high +0.6 points and a crash (benchmarks/README.md).
     """
 
     laps: int = 10
@@ -320,6 +319,7 @@ class AdaptConfig:
     warning_grip_share: float = 0.45
     steer_reserve: float = 0.04
     sighting_pace: float = 0.3
+    repeat_drop: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -134,13 +134,19 @@ def test_checkpoint_round_trip(setup):
     wrong = dict(arrays, state_000=np.zeros(3))
     with pytest.raises(ValueError, match="shape"):
         loop.state_from_arrays(state, wrong)
-    # a checkpoint from before LoopState.started and .failure_nodes (its last leaves) loads
-    # with the template's values
+    # checkpoints from before LoopState.warnings (its last two leaves), and from before
+    # .started and .failure_nodes too, load with the template's values for what they lack
     n = len(jax.tree_util.tree_leaves(state))
-    older = {k: v for k, v in arrays.items() if k not in (f"state_{n - 1:03d}", f"state_{n - 2:03d}")}
-    loaded = loop.state_from_arrays(state, older)[0]
-    assert not bool(loaded.started) and not np.asarray(loaded.failure_nodes).any()
-    np.testing.assert_array_equal(np.asarray(loaded.M), np.asarray(new.M))
+    for missing in (2, 4):
+        older = {k: v for k, v in arrays.items()
+                 if k not in {f"state_{n - i:03d}" for i in range(1, missing + 1)}}
+        loaded = loop.state_from_arrays(state, older)[0]
+        assert np.isinf(np.asarray(loaded.warnings.M)).all()
+        np.testing.assert_array_equal(np.asarray(loaded.M), np.asarray(new.M))
+        if missing == 4:
+            assert not bool(loaded.started) and not np.asarray(loaded.failure_nodes).any()
+        else:
+            assert bool(loaded.started) == bool(new.started)
     with pytest.raises(ValueError, match="state_000"):
         loop.state_from_arrays(state, {k: v for k, v in arrays.items() if k != "state_000"})
 
@@ -616,7 +622,7 @@ def test_executed_clearance_on_a_ring_is_the_footprint_distance_to_the_circles()
     of walls at radii 2.2 and 3.8 m equals the analytic distance of the footprint's points
     to the two circles (to the sdf grid's interpolation error)."""
     from jaxrace import sim
-    from jaxrace.loop.lap_step import executed_clearance
+    from jaxrace.loop.held_warnings import executed_clearance
     from jaxrace.plant import footprint_points
 
     th = np.arange(240) / 240 * 2 * np.pi

@@ -216,8 +216,9 @@ def final_raceline(result: AdaptResult):
 # ----------------------------------------------------------------------------- checkpoints
 
 #: LoopState's last fields, added after checkpoints of the earlier layout were written
-#: (``started``, ``failure_nodes``): a checkpoint without them loads with the template's values.
-ADDED_LEAVES = 2
+#: (``started``, ``failure_nodes``, then ``warnings``'s two): a checkpoint without them loads with
+#: the template's values.
+ADDED_LEAVES = 4
 
 
 def state_arrays(state: LoopState, laps: Sequence[Lap]) -> dict:

@@ -10,10 +10,10 @@ from jaxrace import cmaes, feedback, nurbs, sim, timing
 from jaxrace.constraint_map import ConstraintMap, lateral_scale_at, observed_range, scale_at, split_map
 from jaxrace.feedback import FeedbackParams
 from jaxrace.grid import Grid
+from jaxrace.loop.held_warnings import WarningMemory, empty_memory, held_errors
 from jaxrace.loop.replan import replan
 from jaxrace.loop.tyres import (cap_to_friction, failure_nodes, floor_to_readings, friction_read,
                                 next_slip_mu, slip_on, start_at_friction, tyre_readings)
-from jaxrace.plant import footprint_clearance
 from jaxrace.problem import (RacelineProblem, feedback_params, map_limits, mpc_weights, plant_params,
                              sim_settings, slip_at, vehicle_params, wide_dtype)
 from jaxrace.program_cache import cached_jit
@@ -54,6 +54,7 @@ class LoopState(NamedTuple):
         (``loop.start_at_friction``, once per run).
       failure_nodes: (NX, NY) bool, map nodes near a failure of the run so far
         (``loop.failure_nodes``; ``adapt.read_floor`` spares them).
+      warnings: WarningMemory of the first warning near each node (``adapt.repeat_drop``).
     """
 
     theta: jnp.ndarray
@@ -70,6 +71,7 @@ class LoopState(NamedTuple):
     mpc_slip_mu: jnp.ndarray | None = None
     started: jnp.ndarray | None = None
     failure_nodes: jnp.ndarray | None = None
+    warnings: WarningMemory | None = None
 
 
 class LapRecord(NamedTuple):
@@ -147,7 +149,8 @@ def init_state(problem: RacelineProblem, theta, cma_state: cmaes.CMAState,
                      gains=loop_gains(cfg) if gains is None else gains,
                      M_perp=as_wide(cmap.M_perp), V_perp=as_wide(cmap.V_perp),
                      mpc_slip_mu=jnp.asarray(cfg.sim.mpc_slip_mu, wide),
-                     started=jnp.asarray(False), failure_nodes=jnp.zeros(cmap.M.shape, bool))
+                     started=jnp.asarray(False), failure_nodes=jnp.zeros(cmap.M.shape, bool),
+                     warnings=empty_memory(cmap.M.shape, wide))
 
 
 def state_map(problem: RacelineProblem, state: LoopState) -> ConstraintMap:
@@ -208,32 +211,20 @@ def arc_length_of(problem: RacelineProblem, xy) -> jnp.ndarray:
     return jnp.asarray(g.centerline_s, xy.dtype)[idx]
 
 
-def executed_clearance(problem: RacelineProblem, lap: sim.LapResult, dtype) -> jnp.ndarray:
-    """(J,) smallest distance [m] of the car's footprint to the walls at each executed
-    sample (``plant.footprint_clearance`` of the pose; the rear-axle states of ``lap``)."""
-    pp, lr = plant_params(problem.config), problem.config.sim.lr
-    sdf = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), problem.sdf)
-
-    def one(s5):
-        cog = s5[:2] + lr * jnp.stack([jnp.cos(s5[2]), jnp.sin(s5[2])])
-        zero = jnp.zeros((), dtype)
-        return footprint_clearance(jnp.stack([cog[0], cog[1], zero, zero, s5[2], zero, zero]), sdf, pp)
-
-    return jax.vmap(one)(jnp.asarray(lap.states, dtype))
-
-
 class Learned(NamedTuple):
-    """Result of ``learn``: the new map, cells touched, whether the lap failed anywhere, and
-    ``failing`` (J,) bool: the valid samples with a conservative (negative) error."""
+    """Result of ``learn``: the new map, cells touched, whether the lap failed anywhere,
+    ``failing`` (J,) bool: the valid samples with a conservative (negative) error, and the
+    new WarningMemory (None if none was given)."""
 
     cmap: ConstraintMap
     cells_updated: jnp.ndarray
     failed: jnp.ndarray
     failing: jnp.ndarray | None = None
+    warnings: WarningMemory | None = None
 
 
 def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: sim.LapResult,
-          fb: FeedbackParams, grip_mu=None) -> Learned:
+          fb: FeedbackParams, grip_mu=None, warnings: WarningMemory | None = None) -> Learned:
     """Blame regions + Kalman map update from one executed lap (paper Sec. III-D).
 
     ``fb.w_plus`` includes the progress scale; ``fb.V_crash`` acts on a crashed lap only.
@@ -241,7 +232,7 @@ def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: si
     error, i.e. it reached ``e_th`` or ended the lap in a crash. A split map updates each
     channel with its weight of every sample's error (``feedback.channel_weights``).
     ``grip_mu`` (J,): the tyres' friction read at each sample (NaN: unknown), for
-    ``adapt.warning_grip_share``.
+    ``adapt.warning_grip_share``; ``warnings``: the run's WarningMemory (``held_errors``).
     """
     a, dt, k = problem.config.adapt, ref.xy.dtype, ref.xy.shape[0]
     fb = fb._replace(V_crash=jnp.where(lap.crashed, fb.V_crash, 0.0))   # only a crash resets V
@@ -257,14 +248,7 @@ def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: si
         e_hat = feedback.footprint_error(jnp.asarray(lap.states, dt), e_hat, ref.xy, ref.heading,
                                          lap.i_min, s.lr, s.length, s.width)
     crash = feedback.crash_sample(lap.valid, lap.crashed)
-    if a.warning_clearance > 0:   # a warning in open space is the tracker's, not the grip's
-        e_hat = feedback.open_space_warnings(e_hat, executed_clearance(problem, lap, dt), fb.e_th,
-                                             a.warning_clearance, keep=crash)
-    if a.warning_grip_share > 0 and grip_mu is not None:   # far inside the tyres' grip: the tracker's
-        i = lap.i_min
-        demand = feedback.grip_demand(ref.speed[i], ref.curvature[i], ref.a_par[i], grip_mu.astype(dt))
-        e_hat = feedback.hold_warnings(e_hat, fb.e_th, demand < a.warning_grip_share,   # NaN: not held
-                                       keep=crash)
+    e_hat, warnings = held_errors(problem, cmap, ref, lap, e_hat, fb.e_th, crash, grip_mu, warnings)
     blamed = feedback.blame(ref.a_par, e_hat, lap.i_min, lap.valid, fb,
                             max_region, crashed=lap.crashed, form=a.error_form,
                             utilisation=util if a.gate_by_utilisation else None,
@@ -277,7 +261,7 @@ def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: si
         upd = _update_channel(problem, cmap.M, cmap.V, cmap, ref, blamed.error, blamed.measured,
                               s_ref, fb)
         return Learned(cmap._replace(M=upd.M, V=upd.V), jnp.sum(upd.updated).astype(jnp.int32), failed,
-                       failing)
+                       failing, warnings)
     weights = feedback.channel_weights(*feedback.limit_shares(
         ref.speed, ref.curvature, ref.a_par, a_par_max, a_perp_max, problem.combined))
     new, cells = {}, jnp.zeros(cmap.M.shape, bool)
@@ -289,7 +273,8 @@ def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: si
                               blamed.measured & (weight > feedback.SHARE_MIN), s_ref, fb)
         new[name], cells = upd, cells | upd.updated
     return Learned(cmap._replace(M=new["par"].M, V=new["par"].V, M_perp=new["perp"].M,
-                                 V_perp=new["perp"].V), jnp.sum(cells).astype(jnp.int32), failed, failing)
+                                 V_perp=new["perp"].V), jnp.sum(cells).astype(jnp.int32), failed, failing,
+                   warnings)
 
 
 def _update_channel(problem: RacelineProblem, M, V, cmap: ConstraintMap, ref: Reference, error,
@@ -384,13 +369,14 @@ def drive_and_learn(problem: RacelineProblem, state: LoopState, friction: Grid) 
     fb = g.feedback._replace(w_plus=g.feedback.w_plus * state.progress_scale)
     grip_mu = (friction_read(problem, readings, slip_mu, fitted)
                if problem.config.adapt.warning_grip_share > 0 else None)
-    learned = learn(problem, cmap, ref, lap, fb, grip_mu)
+    learned = learn(problem, cmap, ref, lap, fb, grip_mu, state.warnings)
     if pace < 1.0:   # a clean sighting lap shows the tyres, not the map's limits: nor its failures
         keep = sighting & ~lap.crashed
-        learned = Learned(jax.tree_util.tree_map(lambda old, new: jnp.where(keep, old, new), cmap,
-                                                 learned.cmap),
+        back = lambda old, new: jnp.where(keep, old, new)  # noqa: E731
+        learned = Learned(jax.tree_util.tree_map(back, cmap, learned.cmap),
                           jnp.where(keep, 0, learned.cells_updated), learned.failed & ~keep,
-                          learned.failing & ~keep)
+                          learned.failing & ~keep, jax.tree_util.tree_map(back, state.warnings,
+                                                                          learned.warnings))
     # the start trusts a uniform grip: not after a lap that crashed (a patch, or less grip)
     start_now = start_lap(problem, state, lap_no, lap.crashed)
     started = start_at_friction(problem, learned.cmap, slip_mu, fitted, start_now)
@@ -417,7 +403,8 @@ def drive_and_learn(problem: RacelineProblem, state: LoopState, friction: Grid) 
         sighting=sighting)
     new = state._replace(M=learned.cmap.M, V=learned.cmap.V, progress_scale=scale, lap=lap_no,
                          M_perp=learned.cmap.M_perp, V_perp=learned.cmap.V_perp, mpc_slip_mu=slip_mu,
-                         started=_started(state) | (start_now & fitted), failure_nodes=spared)
+                         started=_started(state) | (start_now & fitted), failure_nodes=spared,
+                         warnings=learned.warnings)
     key = jax.random.fold_in(jax.random.PRNGKey(state.seed + lap_no), 0)
     return Driven(new, record, planning_map(learned.cmap, g.explore), key)
 
