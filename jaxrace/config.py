@@ -137,10 +137,10 @@ def _validate_vehicle_adapt(config: Config, source: str) -> None:
     if config.vehicle.limits not in ("box", "ellipse"):
         raise ConfigError(f"{source}: [vehicle] limits must be 'box' or 'ellipse', got {config.vehicle.limits!r}")
     ad = config.adapt
-    if ad.error_form not in ("margin", "paper"):
-        raise ConfigError(f"{source}: [adapt] error_form must be 'margin' or 'paper', got {ad.error_form!r}")
-    if not ad.e_max >= ad.e_th:
-        raise ConfigError(f"{source}: [adapt] e_max must be >= e_th, got {ad.e_max} < {ad.e_th}")
+    if ad.error_form not in ("margin", "paper", "ramp"):
+        raise ConfigError(f"{source}: [adapt] error_form must be 'margin', 'paper' or 'ramp', got {ad.error_form!r}")
+    if not (ad.e_max > ad.e_th if ad.error_form == "ramp" else ad.e_max >= ad.e_th):
+        raise ConfigError(f"{source}: [adapt] e_max must be >= e_th (> for 'ramp'), got {ad.e_max}, {ad.e_th}")
     if ad.limits not in ("ellipse", "box", "vehicle"):
         raise ConfigError(f"{source}: [adapt] limits must be 'ellipse', 'box' or 'vehicle', got {ad.limits!r}")
     if not 0.0 < ad.failure_backoff <= 1.0:

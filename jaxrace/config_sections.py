@@ -145,8 +145,8 @@ class AdaptConfig:
       M_min, M_max: bounds of the scale factors.
       max_region: longest blame region [m] (caps regions when a_par rarely changes sign).
       scenario: friction scenario name or file.
-      error_form: "margin" (default: w_plus * (e_th - e_hat) below e_th) or "paper"
-        (w_plus * e_hat); see jaxrace.feedback.
+      error_form: "margin" (default: w_plus * (e_th - e_hat) below e_th), "paper" (w_plus *
+        e_hat) or "ramp" (above e_th 0 at e_th to the paper's at e_max); jaxrace.feedback.
       spread: where conservative (negative) errors go: "corridor" (default: every cell
         across the corridor within ``radius`` along the track of a blamed point, so the
         next plan cannot dodge a lowered patch by moving sideways into cells still at

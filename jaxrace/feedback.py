@@ -63,16 +63,13 @@ class FeedbackParams(NamedTuple):
       R: measurement-noise variance.
       Q: process-noise variance.
       M_min, M_max: bounds of the scale factors.
-      e_max: conservative errors saturate here [m]: beyond about the car's margin the
-        error measures how far the car slid after losing grip, not how much grip was
-        missing (a 1 m slide would otherwise floor a cell that was 10 % too optimistic).
+      e_max: conservative errors saturate here [m] (beyond the car's margin the error
+        measures how far the car slid, not how much grip was missing).
       relative: exponent of M in the progressive step, ``M += K e M^relative`` for e > 0
-        (1: relative steps, "use x % more of what you used"; 0: the paper's additive
-        step). A cell lowered to 0.2 after a failure then creeps back at a fifth of the
-        speed, instead of crossing its true limit again a few laps later.
-      V_crash: the variance of every cell with a conservative error is raised to at least
-        this before the update (``adapt.crash_variance``; ``loop.learn`` sets it to 0 on a
-        lap that did not crash; 0: off).
+        (1: relative steps, so a cell lowered to 0.2 creeps back at a fifth of the speed;
+        0: the paper's additive step).
+      V_crash: conservative cells get at least this variance before the update
+        (``adapt.crash_variance``; ``loop.learn`` sets it to 0 on a lap without a crash).
     """
 
     e_th: float = _A.e_th
@@ -142,7 +139,7 @@ def transition_indices(crossings, i_min):
     return jnp.where(last_of_lap >= 0, i_tr, i_min)
 
 
-ERROR_FORMS = ("margin", "paper")
+ERROR_FORMS = ("margin", "paper", "ramp")
 
 
 def modulated_error(e_hat, e_th, w_plus, w_minus, form: str = "margin", e_max=math.inf):
@@ -151,12 +148,16 @@ def modulated_error(e_hat, e_th, w_plus, w_minus, form: str = "margin", e_max=ma
     ``form="paper"``: ``w_plus * e_hat`` if ``e_hat < e_th`` else ``w_minus * e_hat``.
     ``form="margin"`` (default): ``w_plus * (e_th - e_hat)`` below the threshold, the
     paper's ``w_minus * e_hat`` at or above it (see the module docstring for why).
-    ``e_max``: the conservative branch uses ``min(e_hat, e_max)`` (default: no cap).
-    """
+    ``form="ramp"``: the margin's, but above ``e_th`` ``w_minus e_max (e_hat - e_th) /
+    (e_max - e_th)``, 0 at ``e_th`` to the paper's at ``e_max`` (finite, > ``e_th``).
+    ``e_max``: the conservative branch uses ``min(e_hat, e_max)`` (default: no cap)."""
     if form not in ERROR_FORMS:
         raise ValueError(f"modulated_error: form must be one of {ERROR_FORMS}, got {form!r}")
-    below = w_plus * (e_th - e_hat) if form == "margin" else w_plus * e_hat
-    return jnp.where(e_hat < e_th, below, w_minus * jnp.minimum(e_hat, e_max))
+    below = w_plus * (e_th - e_hat) if form in ("margin", "ramp") else w_plus * e_hat
+    e_cap = jnp.minimum(e_hat, e_max)
+    above = (w_minus * e_max * (e_cap - e_th) / (e_max - e_th) if form == "ramp"
+             else w_minus * e_cap)
+    return jnp.where(e_hat < e_th, below, above)
 
 
 def crash_sample(valid, crashed):
@@ -178,7 +179,7 @@ def blame(ref_a_par, e_hat, i_min, valid, params: FeedbackParams, max_region: in
       max_region: longest blame region in reference samples (static int).
       crashed: bool (scalar), the lap ended in a crash: its last valid sample
         counts as an error of at least ``e_th`` whatever ``e_hat`` it had.
-      form: modulated-error form, "margin" (default) or "paper" (static).
+      form: modulated-error form, "margin" (default), "paper" or "ramp" (static).
       utilisation: optional (K,) share in [0, 1] of its acceleration limits that each
         reference sample was planned to use (``limit_utilisation``). Positive errors
         reaching a sample are scaled by it: a sample planned at 30 % of the limits that
@@ -197,6 +198,9 @@ def blame(ref_a_par, e_hat, i_min, valid, params: FeedbackParams, max_region: in
     i_tr = transition_indices(acceleration_sign_changes(ref_a_par), i_min)
     e_eff = jnp.where(crash_sample(valid, crashed), jnp.maximum(e_hat, params.e_th), e_hat)
     e = modulated_error(e_eff, params.e_th, params.w_plus, params.w_minus, form, params.e_max)
+    if form == "ramp":   # a crash is a whole failure whatever its e_hat: the paper's step
+        e = jnp.where(crash_sample(valid, crashed),
+                      params.w_minus * jnp.minimum(e_eff, params.e_max), e)
     if conservative is not None:
         e = jnp.where(e_eff >= params.e_th, jnp.minimum(conservative, 0.0), e)
     length = jnp.minimum(jnp.mod(i_min - i_tr, k), max_region)        # (J,)

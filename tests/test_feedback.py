@@ -50,6 +50,31 @@ def test_modulated_error():
         fb.modulated_error(e_hat, 0.1, 2.0, -3.0, "other")
 
 
+def test_ramp_error_grows_from_zero_at_the_threshold_to_the_paper_step_at_e_max():
+    """``form="ramp"``: the margin's progressive branch; above ``e_th`` the straight line from
+    0 at e_th to ``w_minus e_max`` at e_max (here -3 * 0.3 = -0.9), flat beyond."""
+    e_hat = np.array([0.0, 0.05, 0.1, 0.106, 0.2, 0.3, 0.5])
+    line = -3.0 * 0.3 * (np.minimum(e_hat, 0.3) - 0.1) / (0.3 - 0.1)
+    want = np.where(e_hat < 0.1, 2.0 * (0.1 - e_hat), line)
+    np.testing.assert_allclose(fb.modulated_error(e_hat, 0.1, 2.0, -3.0, "ramp", e_max=0.3), want,
+                               atol=1e-15)
+    np.testing.assert_allclose(want[[2, 3, 4, 5, 6]], [0.0, -0.027, -0.45, -0.9, -0.9], atol=1e-12)
+
+
+def test_ramp_blame_takes_the_paper_step_at_a_crash():
+    """A crash with ``e_hat`` below ``e_th`` is a whole failure under "ramp" too: its sample
+    gets the paper's ``w_minus max(e_hat, e_th)``, the other samples the ramp."""
+    k, j = 40, 10
+    a_par = jnp.where(jnp.arange(k) < 20, 1.0, -1.0)
+    e_hat = jnp.asarray([0.0] * 6 + [0.2, 0.02, 0.02, 0.05])
+    i_min = jnp.arange(j) * 2 + 10
+    params = fb.FeedbackParams(e_th=0.1, w_minus=-2.0, e_max=0.3)
+    res = fb.blame(a_par, e_hat, i_min, jnp.ones(j, bool), params, 40, crashed=True, form="ramp")
+    assert float(res.modulated[-1]) == pytest.approx(-2.0 * 0.1)          # the crash
+    assert float(res.modulated[6]) == pytest.approx(-2.0 * 0.3 * 0.1 / 0.2)  # a warning of 0.2 m
+    assert float(res.modulated[7]) == pytest.approx(params.w_plus * 0.08)
+
+
 def ref_blame(a_par, e_hat, i_min, valid, p, max_region, form):
     k = len(a_par)
     lists = [[] for _ in range(k)]
