@@ -147,6 +147,8 @@ class AdaptConfig:
       scenario: friction scenario name or file.
       error_form: "margin" (default: w_plus * (e_th - e_hat) below e_th), "paper" (w_plus *
         e_hat) or "ramp" (above e_th 0 at e_th to the paper's at e_max); jaxrace.feedback.
+      ramp_share: with "ramp", only warnings where the plan asked for less than this share of
+        the circle the tyres read get the ramp, the others the paper's step (0: all the ramp).
       spread: where conservative (negative) errors go: "corridor" (default: every cell
         across the corridor within ``radius`` along the track of a blamed point, so the
         next plan cannot dodge a lowered patch by moving sideways into cells still at
@@ -250,12 +252,10 @@ class AdaptConfig:
         0.45 (default; 5 maps x 4 scenarios x 3 seeds x 15 laps): as close to the OCP or
         closer in all 20 rows (the patches 0.4-2.1 points), the same 5 crashes. At 0.7 (0.5)
         kidney crashed on laps 8-10 (10): its warnings at 0.6-0.7 of the circle warn truly.
-      steer_reserve: the closed loop plans with this ``vehicle.steer_reserve`` [rad], whose
-        docstring says why (``problem.loop_config``; the static optimiser keeps the
-        vehicle's, 0 by default, and ``--set vehicle.steer_reserve`` does not reach the
-        loop). 0.04 (default; 5 maps x 4 scenarios x 2 seeds x 15 laps): 41 crashes in 600 laps instead of 47, 7 from lap 3 on
-        instead of 12; 0.3-0.4 points slower at high grip on f1_aut and wall1, 1.3-1.5 on
-        JFR's hairpins (0.02: 45 crashes, 11 from lap 3 on; benchmarks/README.md).
+      steer_reserve: the closed loop plans with this ``vehicle.steer_reserve`` [rad] (why: its
+        docstring; the static optimiser keeps the vehicle's, 0 by default). 0.04 (default, 5
+        maps x 4 scenarios x 2 seeds): 41 crashes in 600 laps instead of 47 (0.02: 45); 0.3-0.4
+        points slower at high grip on f1_aut and wall1, 1.3-1.5 on JFR (benchmarks/README.md).
       sighting_pace: until the map is started from the tyres (the first clean lap with a tyre
         fit, ``start_on``; at most ``loop.SIGHTING_LAPS`` laps), the car drives its raceline at
         this share of the planned accelerations (the same path in T / sqrt(pace)): sighting
@@ -270,8 +270,8 @@ class AdaptConfig:
         (within -0.01..+0.03 m): lowering buys lap time there, not tracking. 0: off (every
         warning lowers the map; on wall1 at mu 0.9 one 0.106 m warning 5 cm from a wall took
         200 cells down by up to 9 % a lap, to M 0.40 by lap 15, the error the same). 0.1 on
-        f1_aut and wall1 x high/medium/low x 3 seeds: 0.2-0.5 points closer on wall1 and f1_aut
-        medium, but f1_aut high +0.6 points and a crash (benchmarks/README.md).
+        f1_aut, wall1 x 3 grips x 3 seeds: 0.2-0.5 points closer on wall1 and f1_aut medium,
+        f1_aut high +0.6 points and a crash (benchmarks/README.md).
     """
 
     laps: int = 10
@@ -320,6 +320,7 @@ class AdaptConfig:
     steer_reserve: float = 0.04
     sighting_pace: float = 0.3
     repeat_drop: float = 0.0
+    ramp_share: float = 0.0
 
 
 @dataclass(frozen=True)

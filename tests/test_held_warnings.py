@@ -107,3 +107,29 @@ def test_learn_with_a_held_repeat_learns_what_the_lap_without_that_warning_learn
     acted = loop.learn(off, lowered, ref, lap, fb, warnings=first.warnings)
     assert acted.failed
     assert float(np.min(np.asarray(acted.cmap.M) - np.asarray(reference.cmap.M))) < -1e-3
+
+
+def test_ramp_errors_take_the_ramp_only_far_inside_the_circle_read():
+    """``ramp_errors``: four warnings of 0.15 m planned at 0.3, 0.59, 0.61 and 0.9 of a
+    1.0 g circle (a_par 0, v^2 kappa = share g), one at 0.3 where the tyres read nothing, and a
+    crash at 0.3: the ramp ``-2 * 0.3 * 0.05 / 0.2`` only below ``ramp_share`` 0.6 with a reading,
+    the paper's ``-2 * 0.15`` elsewhere and at the crash."""
+    from types import SimpleNamespace
+
+    from jaxrace.feedback import FeedbackParams
+    from jaxrace.loop.held_warnings import ramp_errors
+    from jaxrace.reference import Reference
+    from jaxrace.vehicle import G
+
+    share = np.array([0.3, 0.59, 0.61, 0.9, 0.3, 0.3])
+    n = share.size
+    ref = Reference(xy=jnp.zeros((n, 2)), heading=jnp.zeros(n), speed=jnp.full(n, 2.0),
+                    curvature=jnp.asarray(share * G / 4.0), a_par=jnp.zeros(n), T=jnp.asarray(1.0))
+    lap = SimpleNamespace(i_min=jnp.arange(n))
+    problem = SimpleNamespace(config=SimpleNamespace(adapt=SimpleNamespace(ramp_share=0.6)))
+    fb = FeedbackParams(e_th=0.1, w_minus=-2.0, e_max=0.3)
+    grip_mu = jnp.asarray([1.0, 1.0, 1.0, 1.0, np.nan, 1.0])
+    crash = jnp.asarray([False] * 5 + [True])
+    got = np.asarray(ramp_errors(problem, ref, lap, jnp.full(n, 0.15), fb, crash, grip_mu))
+    ramp, paper = -2.0 * 0.3 * 0.05 / 0.2, -2.0 * 0.15
+    np.testing.assert_allclose(got, [ramp, ramp, paper, paper, paper, paper], rtol=1e-12)

@@ -125,3 +125,19 @@ def held_errors(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, l
                                       m_planned.astype(dt), lap.valid, e_th, a.repeat_drop, a.radius,
                                       feedback.window_halfwidth(a.radius, a.map_resolution), crash)
     return e_hat, memory
+
+
+def ramp_errors(problem: RacelineProblem, ref: Reference, lap: sim.LapResult, e_hat, fb, crash,
+                grip_mu):
+    """(J,) conservative errors for ``blame(conservative=...)`` under ``adapt.error_form =
+    "ramp"`` with ``adapt.ramp_share`` > 0: the ramp (``feedback.modulated_error``) for a
+    warning where the plan asked for less than ``ramp_share`` of the friction circle the tyres
+    read (``grip_mu`` (J,), NaN: unknown), the paper's ``w_minus min(e_hat, e_max)`` for the
+    others and for the crash (``crash`` (J,) bool). Why: kidney's true warnings come at 0.6-0.7
+    of the circle, and the ramp's small step there let the next lap cross the limit."""
+    i, dt = lap.i_min, e_hat.dtype
+    share = feedback.grip_demand(ref.speed[i], ref.curvature[i], ref.a_par[i], grip_mu.astype(dt))
+    e_eff = jnp.maximum(e_hat, fb.e_th)
+    paper = fb.w_minus * jnp.minimum(e_eff, fb.e_max)
+    ramp = feedback.modulated_error(e_eff, fb.e_th, fb.w_plus, fb.w_minus, "ramp", fb.e_max)
+    return jnp.where(crash | ~(share < problem.config.adapt.ramp_share), paper, ramp)

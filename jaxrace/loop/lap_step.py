@@ -10,7 +10,7 @@ from jaxrace import cmaes, feedback, nurbs, sim, timing
 from jaxrace.constraint_map import ConstraintMap, lateral_scale_at, observed_range, scale_at, split_map
 from jaxrace.feedback import FeedbackParams
 from jaxrace.grid import Grid
-from jaxrace.loop.held_warnings import WarningMemory, empty_memory, held_errors
+from jaxrace.loop.held_warnings import WarningMemory, empty_memory, held_errors, ramp_errors
 from jaxrace.loop.replan import replan
 from jaxrace.loop.tyres import (cap_to_friction, failure_nodes, floor_to_readings, friction_read,
                                 next_slip_mu, slip_on, start_at_friction, tyre_readings)
@@ -249,11 +249,15 @@ def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: si
                                          lap.i_min, s.lr, s.length, s.width)
     crash = feedback.crash_sample(lap.valid, lap.crashed)
     e_hat, warnings = held_errors(problem, cmap, ref, lap, e_hat, fb.e_th, crash, grip_mu, warnings)
+    form, conservative = a.error_form, None
+    if grip:
+        conservative = _grip_errors(problem, cmap, lap, a_par_max, a_perp_max)
+    elif form == "ramp" and a.ramp_share > 0 and grip_mu is not None:   # the ramp where far inside
+        form, conservative = "margin", ramp_errors(problem, ref, lap, e_hat, fb, crash, grip_mu)
     blamed = feedback.blame(ref.a_par, e_hat, lap.i_min, lap.valid, fb,
-                            max_region, crashed=lap.crashed, form=a.error_form,
+                            max_region, crashed=lap.crashed, form=form,
                             utilisation=util if a.gate_by_utilisation else None,
-                            conservative=(_grip_errors(problem, cmap, lap, a_par_max, a_perp_max)
-                                          if grip else None))
+                            conservative=conservative)
     failing = lap.valid & (blamed.modulated < 0)
     failed = jnp.any(failing)
     s_ref = arc_length_of(problem, ref.xy) if a.spread == "corridor" else None
