@@ -147,8 +147,8 @@ class AdaptConfig:
       scenario: friction scenario name or file.
       error_form: "margin" (default: w_plus * (e_th - e_hat) below e_th), "paper" (w_plus *
         e_hat) or "ramp" (above e_th 0 at e_th to the paper's at e_max); jaxrace.feedback.
-      ramp_share: with "ramp", only warnings where the plan asked for less than this share of
-        the circle the tyres read get the ramp, the others the paper's step (0: all the ramp).
+      ramp_share: with "ramp", the ramp only for warnings planned below this share of the read
+        circle, the paper's step for the rest (0: all; kidney crashes with it, 0.6 gains 0.1-0.5).
       spread: where conservative (negative) errors go: "corridor" (default: every cell
         across the corridor within ``radius`` along the track of a blamed point, so the
         next plan cannot dodge a lowered patch by moving sideways into cells still at
