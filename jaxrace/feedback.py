@@ -199,8 +199,8 @@ def blame(ref_a_par, e_hat, i_min, valid, params: FeedbackParams, max_region: in
     e_eff = jnp.where(crash_sample(valid, crashed), jnp.maximum(e_hat, params.e_th), e_hat)
     e = modulated_error(e_eff, params.e_th, params.w_plus, params.w_minus, form, params.e_max)
     if form == "ramp":   # a crash is a whole failure whatever its e_hat: the paper's step
-        e = jnp.where(crash_sample(valid, crashed),
-                      params.w_minus * jnp.minimum(e_eff, params.e_max), e)
+        paper = modulated_error(e_eff, params.e_th, params.w_plus, params.w_minus, "margin", params.e_max)
+        e = jnp.where(crash_sample(valid, crashed), paper, e)
     if conservative is not None:
         e = jnp.where(e_eff >= params.e_th, jnp.minimum(conservative, 0.0), e)
     length = jnp.minimum(jnp.mod(i_min - i_tr, k), max_region)        # (J,)

@@ -138,6 +138,6 @@ def ramp_errors(problem: RacelineProblem, ref: Reference, lap: sim.LapResult, e_
     i, dt = lap.i_min, e_hat.dtype
     share = feedback.grip_demand(ref.speed[i], ref.curvature[i], ref.a_par[i], grip_mu.astype(dt))
     e_eff = jnp.maximum(e_hat, fb.e_th)
-    paper = fb.w_minus * jnp.minimum(e_eff, fb.e_max)
-    ramp = feedback.modulated_error(e_eff, fb.e_th, fb.w_plus, fb.w_minus, "ramp", fb.e_max)
+    paper, ramp = (feedback.modulated_error(e_eff, fb.e_th, fb.w_plus, fb.w_minus, form, fb.e_max)
+                   for form in ("margin", "ramp"))
     return jnp.where(crash | ~(share < problem.config.adapt.ramp_share), paper, ramp)
