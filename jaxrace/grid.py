@@ -95,6 +95,13 @@ def bilinear_np(values, origin, resolution, xy, gradient: bool = False):
     return value, grad
 
 
+def nearest_node(points, origin, resolution, shape):
+    """(ix, iy) (J,) int32 indices of the node nearest each point (J, 2) [m], clipped into
+    the grid of ``shape`` (NX, NY)."""
+    centre = jnp.round((points - origin) / resolution).astype(jnp.int32)
+    return jnp.clip(centre[:, 0], 0, shape[0] - 1), jnp.clip(centre[:, 1], 0, shape[1] - 1)
+
+
 def window_nodes(points, origin, resolution, shape, radius, halfwidth: int):
     """The nodes near each point: the (2 halfwidth + 1)^2 window around its nearest node.
 
@@ -107,7 +114,7 @@ def window_nodes(points, origin, resolution, shape, radius, halfwidth: int):
       window nodes inside the grid within ``radius`` of their point.
     """
     nx, ny = shape
-    centre = jnp.round((points - origin) / resolution).astype(jnp.int32)       # (J, 2)
+    centre = jnp.round((points - origin) / resolution).astype(jnp.int32)       # (J, 2), unclipped
     r = jnp.arange(-halfwidth, halfwidth + 1)
     dx, dy = jnp.meshgrid(r, r, indexing="ij")
     cells = centre[:, None, :] + jnp.stack([dx.ravel(), dy.ravel()], axis=-1)[None]  # (J, W, 2)

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 
 from jaxrace import feedback, sim
 from jaxrace.constraint_map import ConstraintMap, lateral_scale_at, scale_at
-from jaxrace.grid import min_near
+from jaxrace.grid import min_near, nearest_node
 from jaxrace.plant import footprint_clearance
 from jaxrace.problem import RacelineProblem, plant_params
 from jaxrace.reference import Reference
@@ -43,6 +43,13 @@ class WarningMemory(NamedTuple):
 def empty_memory(shape, dtype) -> WarningMemory:
     """A WarningMemory of ``shape`` (NX, NY) that remembers no warning."""
     return WarningMemory(jnp.full(shape, jnp.inf, dtype), jnp.zeros(shape, dtype))
+
+
+def planned_share(ref: Reference, lap: sim.LapResult, grip_mu, dtype):
+    """(J,) share of the friction circle ``grip_mu`` (J,) (NaN: unknown) the plan asked for at
+    each executed sample's closest reference point (``feedback.grip_demand``)."""
+    i = lap.i_min
+    return feedback.grip_demand(ref.speed[i], ref.curvature[i], ref.a_par[i], grip_mu.astype(dtype))
 
 
 def executed_clearance(problem: RacelineProblem, lap: sim.LapResult, dtype) -> jnp.ndarray:
@@ -84,9 +91,7 @@ def hold_repeated(memory: WarningMemory, cmap: ConstraintMap, pos, e_hat, m_plan
       (e_hat (J,) with the held warnings just below ``e_th``, the new WarningMemory).
     """
     dt = e_hat.dtype
-    ij = jnp.round((pos - cmap.origin.astype(dt)) / jnp.asarray(cmap.resolution, dt)).astype(jnp.int32)
-    ix = jnp.clip(ij[:, 0], 0, memory.M.shape[0] - 1)
-    iy = jnp.clip(ij[:, 1], 0, memory.M.shape[1] - 1)
+    ix, iy = nearest_node(pos, cmap.origin.astype(dt), jnp.asarray(cmap.resolution, dt), memory.M.shape)
     m_then, e_then = memory.M[ix, iy], memory.e[ix, iy]
     warning = valid & (e_hat >= e_th)
     if keep is not None:
@@ -116,9 +121,8 @@ def held_errors(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, l
                                              a.warning_clearance, keep=crash)
     i = lap.i_min
     if a.warning_grip_share > 0 and grip_mu is not None:   # far inside the tyres' grip: the tracker's
-        demand = feedback.grip_demand(ref.speed[i], ref.curvature[i], ref.a_par[i], grip_mu.astype(dt))
-        e_hat = feedback.hold_warnings(e_hat, e_th, demand < a.warning_grip_share,   # NaN: not held
-                                       keep=crash)
+        e_hat = feedback.hold_warnings(e_hat, e_th, planned_share(ref, lap, grip_mu, dt)
+                                       < a.warning_grip_share, keep=crash)   # NaN: not held
     if memory is not None and a.repeat_drop > 0:   # lowered since, and no smaller: the tracker's
         m_planned = jnp.minimum(scale_at(cmap, ref.xy), lateral_scale_at(cmap, ref.xy))[i]
         e_hat, memory = hold_repeated(memory, cmap, jnp.asarray(lap.states[:, :2], dt), e_hat,
@@ -135,8 +139,7 @@ def ramp_errors(problem: RacelineProblem, ref: Reference, lap: sim.LapResult, e_
     read (``grip_mu`` (J,), NaN: unknown), the paper's ``w_minus min(e_hat, e_max)`` for the
     others and for the crash (``crash`` (J,) bool). Why: kidney's true warnings come at 0.6-0.7
     of the circle, and the ramp's small step there let the next lap cross the limit."""
-    i, dt = lap.i_min, e_hat.dtype
-    share = feedback.grip_demand(ref.speed[i], ref.curvature[i], ref.a_par[i], grip_mu.astype(dt))
+    share = planned_share(ref, lap, grip_mu, e_hat.dtype)
     e_eff = jnp.maximum(e_hat, fb.e_th)
     paper, ramp = (feedback.modulated_error(e_eff, fb.e_th, fb.w_plus, fb.w_minus, form, fb.e_max)
                    for form in ("margin", "ramp"))
