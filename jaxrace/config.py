@@ -127,8 +127,8 @@ def _validate_optimizer(opt: OptimizerConfig, source: str) -> None:
                           f"{opt.n_samples} x {opt.dense_factor}")
 
 
-def _validate_vehicle_adapt(config: Config, source: str) -> None:
-    """[vehicle] and [adapt]: choices and the ranges the feedback needs."""
+def _validate_vehicle(config: Config, source: str) -> None:
+    """[vehicle]: the steering and the limit model."""
     if not 0.0 <= config.vehicle.steer_reserve < config.vehicle.delta_max:
         raise ConfigError(f"{source}: [vehicle] steer_reserve must be in [0, delta_max) rad, "
                           f"got {config.vehicle.steer_reserve}")
@@ -136,6 +136,11 @@ def _validate_vehicle_adapt(config: Config, source: str) -> None:
         raise ConfigError(f"{source}: [vehicle] delta_max must be below pi/2 rad, got {config.vehicle.delta_max}")
     if config.vehicle.limits not in ("box", "ellipse"):
         raise ConfigError(f"{source}: [vehicle] limits must be 'box' or 'ellipse', got {config.vehicle.limits!r}")
+
+
+def _validate_vehicle_adapt(config: Config, source: str) -> None:
+    """[vehicle] and [adapt]: choices and the ranges the feedback needs."""
+    _validate_vehicle(config, source)
     ad = config.adapt
     if ad.error_form not in ("margin", "paper", "ramp"):
         raise ConfigError(f"{source}: [adapt] error_form must be 'margin', 'paper' or 'ramp', got {ad.error_form!r}")
@@ -160,6 +165,9 @@ def _validate_vehicle_adapt(config: Config, source: str) -> None:
     if not 0.0 <= ad.steer_reserve < config.vehicle.delta_max:
         raise ConfigError(f"{source}: [adapt] steer_reserve must be in [0, [vehicle] delta_max) "
                           f"rad, got {ad.steer_reserve}")
+    if not (0.0 <= ad.a_par < math.inf):
+        raise ConfigError(f"{source}: [adapt] a_par must be a finite acceleration >= 0 m/s^2 "
+                          f"(0: [vehicle] a_par), got {ad.a_par!r}")
     floor = 1.0 / config.sim.lap_budget ** 2   # the paced lap must fit the simulator's budget
     if not floor < ad.sighting_pace <= 1.0:
         raise ConfigError(f"{source}: [adapt] sighting_pace must be in (1 / [sim] lap_budget^2 = "

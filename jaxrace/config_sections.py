@@ -149,10 +149,9 @@ class AdaptConfig:
         e_hat) or "ramp" (above e_th 0 at e_th to the paper's at e_max); jaxrace.feedback.
       ramp_share: with "ramp", the ramp only for warnings planned below this share of the read
         circle, the paper's step for the rest (0: all; kidney crashes with it, 0.6 gains 0.1-0.5).
-      spread: where conservative (negative) errors go: "corridor" (default: every cell
-        across the corridor within ``radius`` along the track of a blamed point, so the
-        next plan cannot dodge a lowered patch by moving sideways into cells still at
-        the prior) or "radius" (the paper: cells within ``radius``, as positive errors).
+      spread: where conservative errors go: "corridor" (default: every cell across the
+        corridor within ``radius`` along the track of a blamed point, so the next plan cannot
+        dodge a lowered patch sideways) or "radius" (the paper: cells within ``radius``).
       gate_by_utilisation: scale positive errors by the share of its acceleration limits
         the reference used at each sample (``feedback.limit_utilisation``): only samples
         planned at the limit can prove that more grip is there.
@@ -193,10 +192,8 @@ class AdaptConfig:
         a patch of low grip is capped after the first lap through it (0: off). With
         ``crash_cut`` 0.1 s it halves the crashes in the two 0.22 patches (5 maps x 2 seeds x
         15 laps: 27 in 150 laps against 66 in 225 without, 2-5 per run). With the old 0.5 s
-        cut it read the patches only where the car survived them for half a second. Giving
-        the MPC's model the true friction at each horizon stage as well (an oracle test,
-        2026-12-17) made every lap crash on four of five maps: the patches' crashes are not
-        the MPC's model.
+        cut it read the patches only where the car survived them for half a second. The MPC's
+        model at the true friction (an oracle test) crashed every lap on four of five maps.
       patch_radius: the reach [m] of ``local_friction``'s cap around a reading of a patch
         (0: ``radius``). The readings find a patch where the car drove through it; the
         rest of it, a line a metre further out, is still at the map it had, and the next
@@ -239,19 +236,20 @@ class AdaptConfig:
       warning_clearance: a warning (``e_hat`` at or above ``e_th``, not the crash) where the
         car's footprint was at least this far from every wall [m] is the tracker's, not the
         grip's: its error is held just below ``e_th`` (``feedback.open_space_warnings``; 0:
-        off, the paper, where every warning lowers the map). On f1_aut at mu 1.1 about half
-        the warnings come at 0.25 m from the walls, on straights and fast bends at 8-10 m/s
-        at under half the friction circle. 0.15 m (the planned line keeps 0.145 m): the five
-        maps x four scenarios x 2 seeds, 0.9-2.0 points closer to the OCP on f1_aut and wall1
-        at high and medium grip, 0.1-14 points with the two patches, 47 crashes in 600 laps
-        against 48 (benchmarks/README.md).
+        off, the paper, where every warning lowers the map). 0.15 m (the planned line keeps
+        0.145 m): 0.9-2.0 points closer to the OCP on f1_aut and wall1 at high and medium grip,
+        47 crashes in 600 laps against 48 (benchmarks/README.md).
       warning_grip_share: a warning (not the crash) where the reference asked for less than
         this share of the friction circle the tyres read there (``feedback.grip_demand`` over
         the lap's tyre fit, or the patch reading where one is lower) is the tracker's, not the
         grip's: its error is held just below ``e_th`` (0: off; needs ``identify_slip``).
-        0.45 (default; 5 maps x 4 scenarios x 3 seeds x 15 laps): as close to the OCP or
-        closer in all 20 rows (the patches 0.4-2.1 points), the same 5 crashes. At 0.7 (0.5)
-        kidney crashed on laps 8-10 (10): its warnings at 0.6-0.7 of the circle warn truly.
+        0.45 (default): as close to the OCP or closer in 20 of 20 rows, the same crashes. At
+        0.7 (0.5) kidney crashed on laps 8-10 (10): its warnings at 0.6-0.7 warn truly.
+      a_par: the closed loop plans with this ``vehicle.a_par`` [m/s^2] (0, default: the
+        vehicle's, the paper's 5, as the static optimiser). One M scales the ellipse, so at the
+        cap braking gets ``a_par / a_perp`` of the circle. 5.5: 0.4-1.1 points closer to the
+        OCP on the five maps, but kidney crashed braking from 10 m/s (laps 2, 8); at 6 f1_aut
+        at mu 0.9 crashed 10 times in 45 laps (benchmarks/README.md).
       steer_reserve: the closed loop plans with this ``vehicle.steer_reserve`` [rad] (why: its
         docstring; the static optimiser keeps the vehicle's, 0 by default). 0.04 (default, 5
         maps x 4 scenarios x 2 seeds): 41 crashes in 600 laps instead of 47 (0.02: 45); 0.3-0.4
@@ -317,6 +315,7 @@ class AdaptConfig:
     grip_min_cut: float = 0.05
     warning_clearance: float = 0.15
     warning_grip_share: float = 0.45
+    a_par: float = 0.0
     steer_reserve: float = 0.04
     sighting_pace: float = 0.3
     repeat_drop: float = 0.0

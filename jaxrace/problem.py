@@ -156,15 +156,15 @@ def lap_steps(config: Config, lap_time: float) -> int:
 
 def loop_config(config: Config) -> Config:
     """The config the closed loop plans with: ``vehicle.limits`` from ``adapt.limits`` (unless
-    that is "vehicle"), ``vehicle.steer_reserve`` from ``adapt.steer_reserve``, and
+    "vehicle"), ``vehicle.steer_reserve`` and ``a_par`` from ``adapt``'s (``a_par`` unless 0), and
     ``optimizer.nlp_refine`` above 1 set to 0: the loop's CMA-ES continues from the static
     raceline at the spec's dimension, which a refined curve would not have."""
-    o, reserve = config.optimizer, config.adapt.steer_reserve
+    o, a, v = config.optimizer, config.adapt, config.vehicle
     if o.nlp_refine > 1:
         config = dataclasses.replace(config, optimizer=dataclasses.replace(o, nlp_refine=0))
-    if config.vehicle.steer_reserve != reserve:
-        config = dataclasses.replace(config, vehicle=dataclasses.replace(config.vehicle,
-                                                                         steer_reserve=reserve))
+    a_par = a.a_par if a.a_par > 0 else v.a_par
+    if (v.steer_reserve, v.a_par) != (a.steer_reserve, a_par):
+        config = dataclasses.replace(config, vehicle=dataclasses.replace(v, steer_reserve=a.steer_reserve, a_par=a_par))
     lim = config.adapt.limits
     if lim == "vehicle" or lim == config.vehicle.limits:
         return config

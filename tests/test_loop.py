@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from jaxrace import loop, optimize
-from jaxrace.config import load
+from jaxrace.config import ConfigError, load
 from jaxrace.problem import RacelineProblem, loop_config
 from jaxrace.track import Track
 from jaxrace.vehicle import uniform_friction
@@ -191,10 +191,16 @@ def test_wheelbase_changes_the_simulated_car(setup):
 
 def test_loop_config_sets_the_limit_model():
     """adapt.limits (default ellipse) decides the closed loop's limits, adapt.steer_reserve
-    its steering reserve (the car's own limit, kappa_steer, stays)."""
+    its steering reserve (the car's own limit, kappa_steer, stays), adapt.a_par its nominal
+    longitudinal limit (0: the vehicle's)."""
     cfg = load(None, SMALL)
     assert cfg.vehicle.limits == "box" and cfg.adapt.limits == "ellipse"
     assert loop_config(cfg).vehicle.combined
+    assert loop_config(cfg).vehicle.a_par == cfg.vehicle.a_par == 5.0   # adapt.a_par 0
+    longer = load(None, {"adapt": {"a_par": 5.5}})
+    assert (longer.vehicle.a_par, loop_config(longer).vehicle.a_par) == (5.0, 5.5)
+    with pytest.raises(ConfigError, match=r"\[adapt\] a_par must be a finite acceleration"):
+        load(None, {"adapt": {"a_par": -1.0}})
     reserved = load(None, {"adapt": {"steer_reserve": 0.03}})
     assert reserved.vehicle.steer_reserve == 0.0
     planned = loop_config(reserved).vehicle
