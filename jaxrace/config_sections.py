@@ -247,8 +247,8 @@ class AdaptConfig:
         0.7 (0.5) kidney crashed on laps 8-10 (10): its warnings at 0.6-0.7 warn truly.
       a_par: the closed loop plans with this ``vehicle.a_par`` [m/s^2] (0, default: the
         vehicle's, the paper's 5, as the static optimiser). One M scales the ellipse, so at the
-        cap braking gets ``a_par / a_perp`` of the circle. 5.5: 0.4-1.1 points closer to the
-        OCP on the five maps, but kidney crashed braking from 10 m/s (laps 2, 8); at 6 f1_aut
+        cap braking gets ``a_par / a_perp`` of the circle. 5.5: 0.2-1.3 points faster in 17 of
+        20 rows of the sweep, but kidney crashed braking from 10 m/s (laps 2, 8); at 6 f1_aut
         at mu 0.9 crashed 10 times in 45 laps (benchmarks/README.md).
       steer_reserve: the closed loop plans with this ``vehicle.steer_reserve`` [rad] (why: its
         docstring; the static optimiser keeps the vehicle's, 0 by default). 0.04 (default, 5
