@@ -145,11 +145,10 @@ class AdaptConfig:
       M_min, M_max: bounds of the scale factors.
       max_region: longest blame region [m] (caps regions when a_par rarely changes sign).
       scenario: friction scenario name or file.
-      error_form: "ramp" (default: the margin's below e_th, above it 0 at e_th to the paper's
-        at e_max), "margin" (w_plus * (e_th - e_hat) below e_th, the paper's w_minus e_hat
-        above) or "paper" (w_plus * e_hat below); jaxrace.feedback.
+      error_form: "margin" (default: w_plus * (e_th - e_hat) below e_th), "paper" (w_plus *
+        e_hat) or "ramp" (above e_th 0 at e_th to the paper's at e_max); jaxrace.feedback.
       ramp_share: with "ramp", the ramp only for warnings planned below this share of the read
-        circle, the paper's step for the rest (0, default: all; 0.6 measured, benchmarks/README).
+        circle, the paper's step for the rest (0: all; kidney crashes with it, 0.6 gains 0.1-0.5).
       spread: where conservative errors go: "corridor" (default: every cell across the
         corridor within ``radius`` along the track of a blamed point, so the next plan cannot
         dodge a lowered patch sideways) or "radius" (the paper: cells within ``radius``).
@@ -190,8 +189,10 @@ class AdaptConfig:
       local_friction: with ``friction_cap``, where the tyres read (``tyre_identification.
         local_mu``, a quarter second's rolling median) below this fraction of the lap's
         friction, the map nodes within ``radius`` of the car get that friction circle too:
-        a patch of low grip is capped after the first lap through it (0: off). It halves the
-        crashes in the two 0.22 patches (27 in 150 laps against 66 in 225 without). The MPC's
+        a patch of low grip is capped after the first lap through it (0: off). With
+        ``crash_cut`` 0.1 s it halves the crashes in the two 0.22 patches (5 maps x 2 seeds x
+        15 laps: 27 in 150 laps against 66 in 225 without, 2-5 per run). With the old 0.5 s
+        cut it read the patches only where the car survived them for half a second. The MPC's
         model at the true friction (an oracle test) crashed every lap on four of five maps.
       patch_radius: the reach [m] of ``local_friction``'s cap around a reading of a patch
         (0: ``radius``). The readings find a patch where the car drove through it; the
@@ -244,11 +245,11 @@ class AdaptConfig:
         grip's: its error is held just below ``e_th`` (0: off; needs ``identify_slip``).
         0.45 (default): as close to the OCP or closer in 20 of 20 rows, the same crashes. At
         0.7 (0.5) kidney crashed on laps 8-10 (10): its warnings at 0.6-0.7 warn truly.
-      a_par: the closed loop plans with this ``vehicle.a_par`` [m/s^2] (0: the vehicle's, the
-        paper's 5; the static optimiser keeps the vehicle's). One M scales the ellipse, so at
-        the cap braking gets ``a_par / a_perp`` of the circle. 5.5 (default, with
-        ``sim.q_v`` 4: alone kidney crashed braking from 10 m/s); 6: f1_aut at mu 0.9 crashed
-        10 times in 45 laps (benchmarks/README.md).
+      a_par: the closed loop plans with this ``vehicle.a_par`` [m/s^2] (0, default: the
+        vehicle's, the paper's 5, as the static optimiser). One M scales the ellipse, so at the
+        cap braking gets ``a_par / a_perp`` of the circle. 5.5: 0.2-1.3 points faster in 17 of
+        20 rows of the sweep, but kidney crashed braking from 10 m/s (laps 2, 8); at 6 f1_aut
+        at mu 0.9 crashed 10 times in 45 laps (benchmarks/README.md).
       steer_reserve: the closed loop plans with this ``vehicle.steer_reserve`` [rad] (why: its
         docstring; the static optimiser keeps the vehicle's, 0 by default). 0.04 (default, 5
         maps x 4 scenarios x 2 seeds): 41 crashes in 600 laps instead of 47 (0.02: 45); 0.3-0.4
@@ -289,7 +290,7 @@ class AdaptConfig:
     M_max: float = 2.0
     max_region: float = 6.0
     scenario: str = "high"
-    error_form: str = "ramp"
+    error_form: str = "margin"
     spread: str = "corridor"
     gate_by_utilisation: bool = True
     limits: str = "ellipse"
@@ -314,7 +315,7 @@ class AdaptConfig:
     grip_min_cut: float = 0.05
     warning_clearance: float = 0.15
     warning_grip_share: float = 0.45
-    a_par: float = 5.5
+    a_par: float = 0.0
     steer_reserve: float = 0.04
     sighting_pace: float = 0.3
     repeat_drop: float = 0.0
@@ -341,7 +342,6 @@ class SimConfig:
       mpc_horizon: MPC prediction steps; mpc_dt: their length [s]; mpc_iterations:
         Gauss-Newton (iLQR) iterations per control step.
       q_pos, q_head, q_v: MPC weights on position [1/m^2], heading [1/rad^2], speed [s^2/m^2];
-        q_v 4 (1 before 2026-12-24): the MPC brakes as planned, not 2.5 m/s^2 harder (kidney).
       r_da, r_ddd: on input changes; r_a, r_dd: on the inputs; w_bound: on bound violations.
         r_dd = 1e-2 (1e-4 before the ST plant): with less the MPC excites the ST car's
         fast yaw mode (kidney at mu 1.1: a crash in the 9 m/s braking zone at 2.6 cm mean error).
@@ -399,7 +399,7 @@ class SimConfig:
     mpc_iterations: int = 2
     q_pos: float = 20.0
     q_head: float = 1.0
-    q_v: float = 4.0
+    q_v: float = 1.0
     r_da: float = 1e-3
     r_ddd: float = 1e-3
     r_a: float = 0.0

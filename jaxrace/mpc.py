@@ -34,7 +34,7 @@ by default: one (a real-time iteration) is about twice as fast but recovers
 from large errors (a slide, an offset start) with 3-5x larger mean errors. The
 small matrices are nested lists of scalars (see below): the fastest form for
 XLA on CPU. With the default budget from a warm start the first
-input agrees with IPOPT on the same OCP to a few 1e-3 (tests).
+input agrees with IPOPT on the same OCP to about 1e-3 (tests).
 
 Optional (``MPCWeights.disturbance_gain`` > 0, off by default): offset-free MPC, the
 prediction model ``model_step`` = KS step + a sideways drift and a yaw-rate offset

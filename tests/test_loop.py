@@ -196,9 +196,9 @@ def test_loop_config_sets_the_limit_model():
     cfg = load(None, SMALL)
     assert cfg.vehicle.limits == "box" and cfg.adapt.limits == "ellipse"
     assert loop_config(cfg).vehicle.combined
-    assert (cfg.vehicle.a_par, loop_config(cfg).vehicle.a_par) == (5.0, cfg.adapt.a_par) == (5.0, 5.5)
-    vehicles = load(None, {"adapt": {"a_par": 0.0}, "vehicle": {"a_par": 4.0}})
-    assert loop_config(vehicles).vehicle.a_par == 4.0   # 0: the vehicle's
+    assert loop_config(cfg).vehicle.a_par == cfg.vehicle.a_par == 5.0   # adapt.a_par 0
+    longer = load(None, {"adapt": {"a_par": 5.5}})
+    assert (longer.vehicle.a_par, loop_config(longer).vehicle.a_par) == (5.0, 5.5)
     with pytest.raises(ConfigError, match=r"\[adapt\] a_par must be a finite acceleration"):
         load(None, {"adapt": {"a_par": -1.0}})
     reserved = load(None, {"adapt": {"steer_reserve": 0.03}})
@@ -206,7 +206,7 @@ def test_loop_config_sets_the_limit_model():
     planned = loop_config(reserved).vehicle
     assert planned.steer_reserve == 0.03
     assert planned.kappa_max < reserved.vehicle.kappa_max == planned.kappa_steer
-    keep = load(None, {"adapt": {"limits": "vehicle", "steer_reserve": 0.0, "a_par": 0.0},
+    keep = load(None, {"adapt": {"limits": "vehicle", "steer_reserve": 0.0},
                        "optimizer": {"nlp_refine": 0}})
     assert loop_config(keep) is keep
     # the IPOPT polish's refinement would change the loop's NURBS dimension: turned off

@@ -165,8 +165,7 @@ def test_warm_started_default_budget_first_control_close_to_ipopt(track_ref, ipo
     Uj, Jj = solve(x1, Uw, U[0], ref_h1, W, VP, config=CFG)
     Uc, _, Jc, ok = ipopt.solve(np.asarray(x1), ref_h1, np.asarray(U[0]), U_init=np.asarray(Uw))
     assert ok
-    # 2.6e-3 rad/s at t = 3 with the speed weight q_v 4 (1e-3 at q_v 1): two Gauss-Newton steps
-    np.testing.assert_allclose(np.asarray(Uj[0]), Uc[0], atol=3e-3)
+    np.testing.assert_allclose(np.asarray(Uj[0]), Uc[0], atol=2e-3)
     assert float(Jj) == pytest.approx(Jc, rel=1e-4)
 
 
