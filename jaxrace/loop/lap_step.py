@@ -371,8 +371,9 @@ def drive_and_learn(problem: RacelineProblem, state: LoopState, friction: Grid) 
     readings = tyre_readings(problem, lap, state.mpc_slip_mu.dtype)
     slip_mu, fitted = next_slip_mu(problem, readings, state.mpc_slip_mu)
     fb = g.feedback._replace(w_plus=g.feedback.w_plus * state.progress_scale)
-    grip_mu = (friction_read(problem, readings, slip_mu, fitted)
-               if problem.config.adapt.warning_grip_share > 0 else None)
+    a = problem.config.adapt   # the read circle, for the grip-share hold and the gated ramp
+    reads = a.warning_grip_share > 0 or (a.error_form == "ramp" and a.ramp_share > 0)
+    grip_mu = friction_read(problem, readings, slip_mu, fitted) if reads else None
     learned = learn(problem, cmap, ref, lap, fb, grip_mu, state.warnings)
     if pace < 1.0:   # a clean sighting lap shows the tyres, not the map's limits: nor its failures
         keep = sighting & ~lap.crashed
