@@ -188,9 +188,11 @@ def _validate_vehicle_adapt(config: Config, source: str) -> None:
         raise ConfigError(f"{source}: [adapt] limit_map must be 'single' or 'split', got {ad.limit_map!r}")
     if ad.conservative not in ("slide", "grip"):
         raise ConfigError(f"{source}: [adapt] conservative must be 'slide' or 'grip', got {ad.conservative!r}")
-    for key in ("grip_safety", "grip_min_cut", "repeat_drop", "ramp_share"):
+    for key in ("grip_safety", "grip_min_cut", "repeat_drop", "ramp_share", "extend_below"):
         if not 0.0 <= getattr(ad, key) < 1.0:
             raise ConfigError(f"{source}: [adapt] {key} must be in [0, 1), got {getattr(ad, key)}")
+    if ad.extend_below > 0 and not ad.gate_by_utilisation:
+        raise ConfigError(f"{source}: [adapt] extend_below needs gate_by_utilisation (the shares it reads)")
     if ad.spread not in ("corridor", "radius"):
         raise ConfigError(f"{source}: [adapt] spread must be 'corridor' or 'radius', got {ad.spread!r}")
     if ad.w_minus >= 0:

@@ -138,12 +138,13 @@ class AdaptConfig:
       V0: initial variance of every cell.
       crash_variance: on a lap that crashed, every cell a conservative error of that lap
         reaches has its variance raised to at least this before the update (0: off, the
-        paper). Each update shrinks V, so by lap 10 a crash lowered a cell by about 0.05 and
-        the loop crashed at one corner lap after lap: a crash says the map there was wrong,
-        whatever its confidence. 0.1 (default, V0): f1_aut medium (split map) 4 crashes, not 9.
+        paper): a crash says the map there was wrong, whatever its confidence (by lap 10 V
+        let a crash lower a cell by 0.05). 0.1 (default, V0): f1_aut medium 4 crashes, not 9.
       radius: cells within this distance [m] of a blame-region point are updated.
-      M_min, M_max: bounds of the scale factors.
-      max_region: longest blame region [m] (caps regions when a_par rarely changes sign).
+      M_min, M_max: bounds of the scale factors; max_region: longest blame region [m].
+      extend_below: a blame region planned below this share of its acceleration limits reaches
+        back one crossing more (``feedback.blame``; 0: the paper's). 0.8 (default): kidney x 8
+        seeds, 0 crashes in 72 laps instead of 5 (0.6: 1), the five maps' sweep the same.
       scenario: friction scenario name or file.
       error_form: "margin" (default: w_plus * (e_th - e_hat) below e_th), "paper" (w_plus *
         e_hat) or "ramp" (above e_th 0 at e_th to the paper's at e_max); jaxrace.feedback.
@@ -265,11 +266,9 @@ class AdaptConfig:
         line at mu 0.6 or in a mu 0.22 patch); 0.5: 26 in 900 (benchmarks/README.md).
       repeat_drop: a warning is held (``loop.held_warnings.hold_repeated``) where the map was
         lowered by this share since the first warning near it and the error stayed as large
-        (within -0.01..+0.03 m): lowering buys lap time there, not tracking. 0: off (every
-        warning lowers the map; on wall1 at mu 0.9 one 0.106 m warning 5 cm from a wall took
-        200 cells down by up to 9 % a lap, to M 0.40 by lap 15, the error the same). 0.1 on
-        f1_aut, wall1 x 3 grips x 3 seeds: 0.2-0.5 points closer on wall1 and f1_aut medium,
-        f1_aut high +0.6 points and a crash (benchmarks/README.md).
+        (within -0.01..+0.03 m): lowering buys lap time there, not tracking. 0: off (on wall1
+        at mu 0.9 one 0.106 m warning took 200 cells down 9 % a lap, the error the same).
+        0.1: 0.2-0.5 points closer on wall1, f1_aut high a crash (benchmarks/README.md).
     """
 
     laps: int = 10
@@ -289,6 +288,7 @@ class AdaptConfig:
     M_min: float = 0.1
     M_max: float = 2.0
     max_region: float = 6.0
+    extend_below: float = 0.8
     scenario: str = "high"
     error_form: str = "margin"
     spread: str = "corridor"

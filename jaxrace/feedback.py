@@ -1,16 +1,15 @@
 """Error feedback: blame regions and the Kalman-like constraint-map update (paper, Sec. III-D/E).
 
 Data flow of one lap: the planned reference (K samples uniform in u, with its
-longitudinal acceleration ``a_par``) and the executed lap (J controller steps,
-each with its tracking error ``e_hat`` and closest reference index ``i_min``)
-become one modulated error per reference sample, which updates the map cells
-near those samples.
+longitudinal acceleration ``a_par``) and the executed lap (J controller steps, each with
+its tracking error ``e_hat`` and closest reference index ``i_min``) become one modulated
+error per reference sample, which updates the map cells near those samples.
 
-* Zero crossings ``Z`` of ``sign(a_par)`` (closed lap: the last sample's
-  neighbour is the first) split the lap into accelerating and braking phases.
-* Each executed sample is blamed on the reference section from
-  ``i_transition`` (the last crossing before ``i_min``, or the lap's last
-  crossing by wrap-around) to ``i_min``: the *blame region*.
+* Zero crossings ``Z`` of ``sign(a_par)`` (closed lap: the last sample's neighbour is
+  the first) split the lap into accelerating and braking phases.
+* Each executed sample is blamed on the reference section from ``i_transition`` (the
+  last crossing before ``i_min``, or the lap's last by wrap-around) to ``i_min``: the
+  *blame region* (optionally one phase further back where no acceleration limit bound).
 * The modulated error (``w_minus < 0``) is fed to every reference sample of the
   region and from there to every map cell within ``radius``. The paper's form is
   ``e = w_plus * e_hat`` if ``e_hat < e_th`` else ``w_minus * e_hat``. Its
@@ -20,22 +19,18 @@ near those samples.
   ``e = w_plus * (e_th - e_hat)`` below the threshold (largest far from the
   limit, zero at it), and keeps the paper's conservative branch above it;
   ``form="paper"`` gives the paper's equation exactly.
-* Per cell, one measurement per lap: the most negative error that reached it
-  if any did (a single failure outweighs many good samples: safety first), else
-  the mean of the positive ones. Samples of one lap are strongly correlated, so
-  feeding each as an independent measurement would collapse ``V`` within a lap.
+* Per cell, one measurement per lap: the most negative error that reached it if any did
+  (safety first), else the mean of the positive ones (samples of one lap are correlated:
+  each as an independent measurement would collapse ``V`` within a lap).
 * Conservative errors may also be spread *across the corridor* (``corridor_errors``):
   to every cell whose nearest centerline point lies within ``radius`` (along the
   track) of a blamed point's. Low grip is a property of the surface, not of the line
   that found it; lowering only a disc around the driven line lets the next plan move
   sideways into cells still at the optimistic prior and fail again.
-* Kalman-like update of each measured cell: ``K = V / (V + R)``,
-  ``M += K e`` (clipped to ``[M_min, M_max]``), ``V = (1 - K) V + Q``.
-* A *split* map (``ConstraintMap.M_perp``) has one such update per channel: each
-  reference sample's error goes to the longitudinal and the lateral channel by how much
-  of its limit use each limit carried (``limit_shares``, ``channel_weights``), so
-  a failure in a pure corner lowers only the lateral limit and a straight braking
-  zone only the longitudinal one.
+* Kalman-like update of each measured cell: ``K = V / (V + R)``, ``M += K e`` (clipped to
+  ``[M_min, M_max]``), ``V = (1 - K) V + Q``.
+* A *split* map (``ConstraintMap.M_perp``) has one such update per channel, each sample's
+  error shared by how much of its limit use each limit carried (``channel_weights``).
 
 All functions are pure, jittable and work on arrays; no Python loop over samples.
 """
@@ -63,11 +58,9 @@ class FeedbackParams(NamedTuple):
       R: measurement-noise variance.
       Q: process-noise variance.
       M_min, M_max: bounds of the scale factors.
-      e_max: conservative errors saturate here [m] (beyond the car's margin the error
-        measures how far the car slid, not how much grip was missing).
-      relative: exponent of M in the progressive step, ``M += K e M^relative`` for e > 0
-        (1: relative steps, so a cell lowered to 0.2 creeps back at a fifth of the speed;
-        0: the paper's additive step).
+      e_max: conservative errors saturate here [m] (beyond it: how far the car slid).
+      relative: exponent of M in the progressive step ``M += K e M^relative`` (e > 0; 1:
+        a cell lowered to 0.2 creeps back at a fifth of the speed; 0: the paper's).
       V_crash: conservative cells get at least this variance before the update
         (``adapt.crash_variance``; ``loop.learn`` sets it to 0 on a lap without a crash).
     """
@@ -161,13 +154,13 @@ def modulated_error(e_hat, e_th, w_plus, w_minus, form: str = "margin", e_max=ma
 
 
 def crash_sample(valid, crashed):
-    """(J,) bool: the lap's last valid sample if the lap ended in a crash (``valid`` (J,) a
-    prefix of the samples), else all False."""
+    """(J,) bool: the lap's last valid sample (``valid`` a prefix) if it ended in a crash."""
     return jnp.logical_and(crashed, jnp.arange(valid.shape[0]) == (jnp.sum(valid) - 1))
 
 
 def blame(ref_a_par, e_hat, i_min, valid, params: FeedbackParams, max_region: int,
-          crashed=False, form: str = "margin", utilisation=None, conservative=None):
+          crashed=False, form: str = "margin", utilisation=None, conservative=None,
+          extend_below=0.0):
     """Attribute the executed lap's errors to reference samples through blame regions.
 
     Args:
@@ -183,12 +176,13 @@ def blame(ref_a_par, e_hat, i_min, valid, params: FeedbackParams, max_region: in
       utilisation: optional (K,) share in [0, 1] of its acceleration limits that each
         reference sample was planned to use (``limit_utilisation``). Positive errors
         reaching a sample are scaled by it: a sample planned at 30 % of the limits that
-        tracked well says nothing about grip above them, so it must not raise them
-        (otherwise cells where the car is slow for other reasons, e.g. next to a
-        lowered patch, creep up lap after lap until a plan uses them and fails).
+        tracked well says nothing about grip above them (cells next to a lowered patch
+        would creep up lap after lap until a plan used them and failed).
       conservative: optional (J,) errors (< 0) that replace the conservative branch
         ``w_minus * e_hat`` where a sample fails (``grip_errors``: sized by the grip that
         was missing instead of by how far the car slid).
+      extend_below: with ``utilisation``, a region planned below this share of its limits
+        everywhere (no acceleration limit bound it) reaches back one more crossing (0: off).
 
     Returns:
       BlameResult.
@@ -204,8 +198,14 @@ def blame(ref_a_par, e_hat, i_min, valid, params: FeedbackParams, max_region: in
     if conservative is not None:
         e = jnp.where(e_eff >= params.e_th, jnp.minimum(conservative, 0.0), e)
     length = jnp.minimum(jnp.mod(i_min - i_tr, k), max_region)        # (J,)
-    offset = jnp.mod(jnp.arange(k)[None, :] - (i_min - length)[:, None], k)  # (J, K)
-    covers = jnp.logical_and(offset <= length[:, None], valid[:, None])
+    covers = lambda n: (jnp.mod(jnp.arange(k)[None, :] - (i_min - n)[:, None], k)  # noqa: E731
+                        <= n[:, None]) & valid[:, None]                          # (J, K)
+    if extend_below > 0 and utilisation is not None:   # why: benchmarks/README.md, kidney
+        bound = jnp.max(jnp.where(covers(length), utilisation[None, :], 0.0), axis=1) >= extend_below
+        i_before = transition_indices(acceleration_sign_changes(ref_a_par), i_tr)
+        longer = jnp.minimum(jnp.mod(i_min - i_before, k), max_region)
+        length = jnp.where(bound, length, jnp.maximum(length, longer))
+    covers = covers(length)
     neg = jnp.logical_and(covers, (e < 0)[:, None])
     pos = jnp.logical_and(covers, (e >= 0)[:, None])
     neg_min = jnp.min(jnp.where(neg, e[:, None], 0.0), axis=0)

@@ -71,3 +71,13 @@ def test_unknown_key_and_section_name_the_file(tmp_path):
         cfg.load(path)
     with pytest.raises(cfg.ConfigError, match="not found"):
         cfg.load(tmp_path / "missing.toml")
+
+
+def test_extend_below_is_a_share_and_needs_the_utilisation_gate():
+    """[adapt] extend_below: in [0, 1), and only with gate_by_utilisation (the shares it reads)."""
+    assert cfg.load(None, {}).adapt.extend_below == 0.8
+    with pytest.raises(cfg.ConfigError, match=r"\[adapt\] extend_below must be in \[0, 1\)"):
+        cfg.load(None, {"adapt": {"extend_below": 1.0}})
+    with pytest.raises(cfg.ConfigError, match=r"extend_below needs gate_by_utilisation"):
+        cfg.load(None, {"adapt": {"gate_by_utilisation": False}})
+    assert not cfg.load(None, {"adapt": {"gate_by_utilisation": False, "extend_below": 0.0}}).adapt.gate_by_utilisation

@@ -360,3 +360,31 @@ def test_open_space_warnings_hold_only_the_warnings_far_from_the_walls():
     # held just below e_th, the margin form's error is a progressive step of about zero
     m = np.asarray(fb.modulated_error(jnp.asarray(out), 0.1, 1.0, -2.0))
     assert np.all(np.abs(m[[1, 3, 4]]) < 1e-6) and m[2] < 0 and m[5] < 0
+
+
+def test_a_blame_region_no_acceleration_limit_bound_reaches_back_one_crossing():
+    """``extend_below``: a failure at sample 70 of a lap accelerating on 0-29 and 60-89 and
+    braking on 30-59 and 90-99. The paper's region runs from the crossing at 59 to 70; planned
+    at 0.3 of its limits there (the speed limit bound it) it reaches back to the crossing at 29
+    (the braking phase planned at 0.9, where the map can act); where a sample of the region
+    was planned at 0.85 it stays the paper's; and off (0) it is the paper's."""
+    K = 100
+    a_par = np.where((np.arange(K) // 30) % 2 == 0, 1.0, -1.0)
+    a_par[90:] = -1.0
+    util = np.full(K, 0.3)
+    util[40:59] = 0.9
+    params = fb.FeedbackParams()
+    args = (jnp.asarray(a_par), jnp.array([0.2]), jnp.array([70]), jnp.array([True]), params, 50)
+    paper = fb.blame(*args, utilisation=jnp.asarray(util))
+    longer = fb.blame(*args, utilisation=jnp.asarray(util), extend_below=0.8)
+    expect = lambda lo: (np.arange(K) >= lo) & (np.arange(K) <= 70)  # noqa: E731
+    np.testing.assert_array_equal(np.asarray(paper.measured), expect(59))
+    np.testing.assert_array_equal(np.asarray(longer.measured), expect(29))
+    e = params.w_minus * 0.2                                         # the paper's step at 0.2 m
+    np.testing.assert_allclose(np.asarray(longer.error)[29:71], e)
+    assert np.all(np.asarray(longer.error)[71:] == 0) and np.all(np.asarray(longer.error)[:29] == 0)
+    util[62] = 0.85                                                  # a bound sample: no reach
+    kept = fb.blame(*args, utilisation=jnp.asarray(util), extend_below=0.8)
+    np.testing.assert_array_equal(np.asarray(kept.measured), expect(59))
+    capped = fb.blame(*args[:-1], 20, utilisation=jnp.asarray(np.full(K, 0.3)), extend_below=0.8)
+    np.testing.assert_array_equal(np.asarray(capped.measured), expect(50))   # max_region holds

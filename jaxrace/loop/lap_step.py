@@ -257,7 +257,7 @@ def learn(problem: RacelineProblem, cmap: ConstraintMap, ref: Reference, lap: si
     blamed = feedback.blame(ref.a_par, e_hat, lap.i_min, lap.valid, fb,
                             max_region, crashed=lap.crashed, form=form,
                             utilisation=util if a.gate_by_utilisation else None,
-                            conservative=conservative)
+                            conservative=conservative, extend_below=a.extend_below)
     failing = lap.valid & (blamed.modulated < 0)
     failed = jnp.any(failing)
     s_ref = arc_length_of(problem, ref.xy) if a.spread == "corridor" else None
