@@ -198,14 +198,14 @@ def blame(ref_a_par, e_hat, i_min, valid, params: FeedbackParams, max_region: in
     if conservative is not None:
         e = jnp.where(e_eff >= params.e_th, jnp.minimum(conservative, 0.0), e)
     length = jnp.minimum(jnp.mod(i_min - i_tr, k), max_region)        # (J,)
-    covers = lambda n: (jnp.mod(jnp.arange(k)[None, :] - (i_min - n)[:, None], k)  # noqa: E731
+    region = lambda n: (jnp.mod(jnp.arange(k)[None, :] - (i_min - n)[:, None], k)  # noqa: E731
                         <= n[:, None]) & valid[:, None]                          # (J, K)
     if extend_below > 0 and utilisation is not None:   # why: benchmarks/README.md, kidney
-        bound = jnp.max(jnp.where(covers(length), utilisation[None, :], 0.0), axis=1) >= extend_below
+        bound = jnp.max(jnp.where(region(length), utilisation[None, :], 0.0), axis=1) >= extend_below
         i_before = transition_indices(acceleration_sign_changes(ref_a_par), i_tr)
         longer = jnp.minimum(jnp.mod(i_min - i_before, k), max_region)
         length = jnp.where(bound, length, jnp.maximum(length, longer))
-    covers = covers(length)
+    covers = region(length)
     neg = jnp.logical_and(covers, (e < 0)[:, None])
     pos = jnp.logical_and(covers, (e >= 0)[:, None])
     neg_min = jnp.min(jnp.where(neg, e[:, None], 0.0), axis=0)
