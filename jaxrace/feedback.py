@@ -27,8 +27,7 @@ error per reference sample, which updates the map cells near those samples.
   track) of a blamed point's. Low grip is a property of the surface, not of the line
   that found it; lowering only a disc around the driven line lets the next plan move
   sideways into cells still at the optimistic prior and fail again.
-* Kalman-like update of each measured cell: ``K = V / (V + R)``, ``M += K e`` (clipped to
-  ``[M_min, M_max]``), ``V = (1 - K) V + Q``.
+* Kalman-like update of each measured cell: ``K = V / (V + R)``, ``M += K e`` (in ``[M_min, M_max]``), ``V = (1 - K) V + Q``.
 * A *split* map (``ConstraintMap.M_perp``) has one such update per channel, each sample's
   error shared by how much of its limit use each limit carried (``channel_weights``).
 
@@ -189,7 +188,8 @@ def blame(ref_a_par, e_hat, i_min, valid, params: FeedbackParams, max_region: in
     """
     k = ref_a_par.shape[0]
     i_min = jnp.asarray(i_min, jnp.int32)
-    i_tr = transition_indices(acceleration_sign_changes(ref_a_par), i_min)
+    crossings = acceleration_sign_changes(ref_a_par)
+    i_tr = transition_indices(crossings, i_min)
     e_eff = jnp.where(crash_sample(valid, crashed), jnp.maximum(e_hat, params.e_th), e_hat)
     e = modulated_error(e_eff, params.e_th, params.w_plus, params.w_minus, form, params.e_max)
     if form == "ramp":   # a crash is a whole failure whatever its e_hat: the paper's step
@@ -202,7 +202,7 @@ def blame(ref_a_par, e_hat, i_min, valid, params: FeedbackParams, max_region: in
                         <= n[:, None]) & valid[:, None]                          # (J, K)
     if extend_below > 0 and utilisation is not None:   # why: benchmarks/README.md, kidney
         bound = jnp.max(jnp.where(region(length), utilisation[None, :], 0.0), axis=1) >= extend_below
-        i_before = transition_indices(acceleration_sign_changes(ref_a_par), i_tr)
+        i_before = transition_indices(crossings, i_tr)     # the crossing before the region's
         longer = jnp.minimum(jnp.mod(i_min - i_before, k), max_region)
         length = jnp.where(bound, length, jnp.maximum(length, longer))
     covers = region(length)
