@@ -180,8 +180,8 @@ def blame(ref_a_par, e_hat, i_min, valid, params: FeedbackParams, max_region: in
       conservative: optional (J,) errors (< 0) that replace the conservative branch
         ``w_minus * e_hat`` where a sample fails (``grip_errors``: sized by the grip that
         was missing instead of by how far the car slid).
-      extend_below: with ``utilisation``, a region planned below this share of its limits
-        everywhere (no acceleration limit bound it) reaches back one more crossing (0: off).
+      extend_below: with ``utilisation`` (needed: ValueError), a region planned below this
+        share of its limits everywhere (none bound) reaches back one more crossing (0: off).
 
     Returns:
       BlameResult.
@@ -198,9 +198,11 @@ def blame(ref_a_par, e_hat, i_min, valid, params: FeedbackParams, max_region: in
     if conservative is not None:
         e = jnp.where(e_eff >= params.e_th, jnp.minimum(conservative, 0.0), e)
     length = jnp.minimum(jnp.mod(i_min - i_tr, k), max_region)        # (J,)
-    region = lambda n: (jnp.mod(jnp.arange(k)[None, :] - (i_min - n)[:, None], k)  # noqa: E731
-                        <= n[:, None]) & valid[:, None]                          # (J, K)
-    if extend_below > 0 and utilisation is not None:   # why: benchmarks/README.md, kidney
+    def region(n):   # (J, K): reference samples i_min - n .. i_min of each valid sample
+        return (jnp.mod(jnp.arange(k)[None, :] - (i_min - n)[:, None], k) <= n[:, None]) & valid[:, None]
+    if extend_below > 0 and utilisation is None:
+        raise ValueError("feedback.blame: extend_below reads the planned shares; pass utilisation")
+    if extend_below > 0:   # why: benchmarks/README.md, kidney
         bound = jnp.max(jnp.where(region(length), utilisation[None, :], 0.0), axis=1) >= extend_below
         i_before = transition_indices(crossings, i_tr)     # the crossing before the region's
         longer = jnp.minimum(jnp.mod(i_min - i_before, k), max_region)
@@ -209,12 +211,10 @@ def blame(ref_a_par, e_hat, i_min, valid, params: FeedbackParams, max_region: in
     neg = jnp.logical_and(covers, (e < 0)[:, None])
     pos = jnp.logical_and(covers, (e >= 0)[:, None])
     neg_min = jnp.min(jnp.where(neg, e[:, None], 0.0), axis=0)
-    pos_count = jnp.sum(pos, axis=0)
-    pos_mean = jnp.sum(jnp.where(pos, e[:, None], 0.0), axis=0) / jnp.maximum(pos_count, 1)
-    has_neg = jnp.any(neg, axis=0)
+    pos_mean = jnp.sum(jnp.where(pos, e[:, None], 0.0), axis=0) / jnp.maximum(jnp.sum(pos, axis=0), 1)
     if utilisation is not None:
         pos_mean = pos_mean * jnp.clip(utilisation, 0.0, 1.0)
-    error = jnp.where(has_neg, neg_min, pos_mean)
+    error = jnp.where(jnp.any(neg, axis=0), neg_min, pos_mean)
     measured = jnp.any(covers, axis=0)
     return BlameResult(jnp.where(measured, error, 0.0), measured, i_tr, e)
 

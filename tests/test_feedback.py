@@ -388,3 +388,5 @@ def test_a_blame_region_no_acceleration_limit_bound_reaches_back_one_crossing():
     np.testing.assert_array_equal(np.asarray(kept.measured), expect(59))
     capped = fb.blame(*args[:-1], 20, utilisation=jnp.asarray(np.full(K, 0.3)), extend_below=0.8)
     np.testing.assert_array_equal(np.asarray(capped.measured), expect(50))   # max_region holds
+    with pytest.raises(ValueError, match="extend_below reads the planned shares"):
+        fb.blame(*args, extend_below=0.8)                            # no shares: not a silent no-op
