@@ -33,7 +33,7 @@ _POSITIVE = {
                   "nlp_per_span"},
     "adapt": {"map_resolution", "e_th", "e_max", "R", "V0", "radius", "M_max", "max_region",
               "grip_window"},
-    "sim": {"dt", "substeps", "lap_budget", "mpc_horizon", "mpc_dt", "mpc_iterations", "lr",
+    "sim": {"dt", "substeps", "lap_budget", "mpc_horizon", "mpc_dt", "mpc_iterations", "mpc_substeps", "lr",
             "width", "length", "delta_dot_max", "a_max", "speed_max", "grip_knee", "C_Sf", "C_Sr",
             "h", "mass", "inertia", "tyre_C", "v_kin", "max_yaw_rate", "max_beta"},
 }
@@ -48,6 +48,8 @@ _NONNEGATIVE = {
 }
 #: Plants the simulator offers (``[sim] plant``).
 PLANTS = ("st_pacejka", "st", "kinematic")
+#: The MPC's prediction models (``[sim] mpc_model``, ``jaxrace.mpc.MODELS``).
+MPC_MODELS = ("ks", "dst")
 #: Where the MPC's horizon starts on the reference (``[sim] reference_clock``).
 CLOCKS = ("time", "progress")
 #: Largest sizes a run accepts: beyond them memory or time would explode before any output.
@@ -216,6 +218,14 @@ def _validate_sim(config: Config, source: str) -> None:
     if sim.reference_clock not in CLOCKS:
         raise ConfigError(f"{source}: [sim] reference_clock must be one of "
                           f"{', '.join(map(repr, CLOCKS))}, got {sim.reference_clock!r}")
+    if sim.mpc_model not in MPC_MODELS:
+        raise ConfigError(f"{source}: [sim] mpc_model must be one of "
+                          f"{', '.join(map(repr, MPC_MODELS))}, got {sim.mpc_model!r}")
+    if sim.mpc_model == "dst" and (sim.plant == "kinematic" or sim.mpc_slip_mu <= 0
+                                   or sim.disturbance_gain > 0):
+        raise ConfigError(f"{source}: [sim] mpc_model 'dst' needs a dynamic plant, mpc_slip_mu > 0 "
+                          f"(its tyres' stiffness) and disturbance_gain 0, got plant {sim.plant!r}, "
+                          f"mpc_slip_mu {sim.mpc_slip_mu}, disturbance_gain {sim.disturbance_gain}")
     if not sim.tyre_E <= 1.0:
         raise ConfigError(f"{source}: [sim] tyre_E must be <= 1 (the Magic Formula), got {sim.tyre_E}")
     for key in ("disturbance_gain", "disturbance_lateral", "disturbance_yaw", "mpc_slip_heading",

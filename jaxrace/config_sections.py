@@ -334,13 +334,14 @@ class SimConfig:
         linear tyres, f1tenth_gym's parameters), "st_pacejka" (the same with Magic-Formula
         tyres that saturate at mu Fz) or "kinematic" (the MPC's own model with a friction
         circle: it tracks to a millimetre and errs only when it leaves the circle);
-        ``jaxrace.plant``. The planner and the MPC stay kinematic (``mpc_slip_mu``).
+        ``jaxrace.plant``. The planner stays kinematic; the MPC too but with ``mpc_model`` "dst".
       dt: plant integration step [s] (RK4); substeps: plant steps per controller step
         (controller period ``dt * substeps``, default 20 Hz).
-      lap_budget: the simulator runs at most ``lap_budget`` times the static raceline's
-        planned lap time (a lap not finished by then counts as not completed).
-      mpc_horizon: MPC prediction steps; mpc_dt: their length [s]; mpc_iterations:
-        Gauss-Newton (iLQR) iterations per control step.
+      lap_budget: a lap runs at most ``lap_budget`` times the static raceline's planned lap
+        time (then counts as not completed).
+      mpc_horizon, mpc_dt, mpc_iterations: MPC steps, their length [s], iLQR iterations per step.
+      mpc_model: "ks" (kinematic, steady tyre slip) or "dst" (dynamic single track, linear tyres,
+        ``vehicle.dst_dynamics``); mpc_substeps: RK4 steps per MPC step of "dst".
       q_pos, q_head, q_v: MPC weights on position [1/m^2], heading [1/rad^2], speed [s^2/m^2];
       r_da, r_ddd: on input changes; r_a, r_dd: on the inputs; w_bound: on bound violations.
         r_dd = 1e-2 (1e-4 before the ST plant): with less the MPC excites the ST car's
@@ -353,10 +354,9 @@ class SimConfig:
         model's steady rear slip angle (``mpc.heading_reference``; 0: the path's tangent).
       mpc_load_transfer: 1 or 0: the MPC's slip model loads its axles by the reference's
         longitudinal acceleration at each stage (CoG height ``h``; ``vehicle.loaded_slip``,
-        ``mpc.stage_vehicles``; 0: the static loads). 1 (default; 5 maps x 4 scenarios x 3
-        seeds x 15 laps): 9 crashes in 900 laps instead of 17 (3 from lap 3 on instead of 9),
-        and 1.5 points closer to the OCP at high grip on f1_aut and wall1, 2.5 at low grip on
-        wall1 (benchmarks/README.md).
+        ``mpc.stage_vehicles``; 0: the static loads). 1 (default; the 60-cell sweep): 9
+        crashes in 900 laps instead of 17, 1.5 points closer to the OCP at high grip on f1_aut
+        and wall1 (benchmarks/README.md).
       disturbance_gain: filter gain in [0, 1] of the MPC's disturbance estimate (offset-free
         MPC: the sideways drift and yaw-rate offset the kinematic model misses,
         ``mpc.update_disturbance``; 0: the nominal model alone); disturbance_lateral,
@@ -366,8 +366,7 @@ class SimConfig:
       delta_dot_max: steering-rate limit [rad/s]; a_max: acceleration limit [m/s^2];
       v_switch: speed above which the positive acceleration limit falls as
         a_max v_switch / v [m/s] (0: off); speed_min, speed_max: the car's speed range [m/s].
-      grip_knee: demand ratio (of the friction circle) where the kinematic plant's tyre
-        saturation starts.
+      grip_knee: demand ratio (of the friction circle) where the kinematic plant saturates.
       C_Sf, C_Sr: cornering stiffness per unit load and friction [1/rad]; h: CoG height [m];
       mass [kg]; inertia: yaw moment of inertia [kg m^2] (f1tenth_gym's car).
       tyre_C, tyre_E: Magic-Formula shape and curvature factors (B = C_S / C per axle, so
@@ -397,6 +396,8 @@ class SimConfig:
     mpc_horizon: int = 20
     mpc_dt: float = 0.05
     mpc_iterations: int = 2
+    mpc_model: str = "ks"
+    mpc_substeps: int = 4
     q_pos: float = 20.0
     q_head: float = 1.0
     q_v: float = 1.0

@@ -49,10 +49,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxrace.config import MPC_MODELS as MODELS  # noqa: F401 (the prediction models, by name)
 from jaxrace.config import SimConfig as _S  # every default below is written once, there
 from jaxrace.mpc_riccati import backward_pass, stage_step  # noqa: F401 (re-exported)
 from jaxrace.reference import Reference, RefPoint, reference_at
-from jaxrace.vehicle import VehicleParams, ks_step, loaded_slip
+from jaxrace.vehicle import VehicleParams, dst_step, ks_step, loaded_slip
 
 
 class MPCConfig(NamedTuple):
@@ -63,12 +64,19 @@ class MPCConfig(NamedTuple):
       gn_iters: iLQR (Gauss-Newton) iterations per control step.
       alphas: line-search step lengths, tried in parallel (the current inputs are
         kept if none lowers the cost).
+      model: the prediction model, one of ``MODELS``: "ks", the kinematic single track with
+        the tyres' steady slip (``vehicle.ks_dynamics``, state (5,)), or "dst", the dynamic
+        single track with linear tyres (``vehicle.dst_dynamics``, state (7,): the KS state,
+        yaw rate and body slip); substeps: RK4 steps per MPC step of "dst" (its slip
+        dynamics are stiff at low speed).
     """
 
     horizon: int = _S.mpc_horizon
     dt: float = _S.mpc_dt
     gn_iters: int = _S.mpc_iterations
     alphas: tuple = (1.0, 0.5, 0.25)
+    model: str = _S.mpc_model
+    substeps: int = _S.mpc_substeps
 
 
 class MPCWeights(NamedTuple):
@@ -159,10 +167,13 @@ def _input_weights(w: MPCWeights):
     return (jnp.stack([w.r_da, w.r_ddd]), jnp.stack([w.r_a, w.r_dd]))
 
 
-def model_step(x, u, d, vehicle: VehicleParams, dt):
+def model_step(x, u, d, vehicle: VehicleParams, dt, model: str = "ks", substeps: int = 1):
     """The prediction model: the KS step plus the disturbance d (2,) held over the step,
     a sideways drift d[0] [m/s] of the rear axle (across the heading at the step's start)
-    and a yaw-rate offset d[1] [rad/s]. d = 0 is ``ks_step`` exactly."""
+    and a yaw-rate offset d[1] [rad/s]. d = 0 is ``ks_step`` exactly. With ``model`` "dst"
+    the dynamic single track's ``substeps`` RK4 steps (x (7,); no disturbance)."""
+    if model == "dst":
+        return dst_step(x, u, vehicle, dt, substeps)
     xn = ks_step(x, u, vehicle, dt)
     th = x[2]
     zero = jnp.zeros_like(th)
@@ -187,14 +198,16 @@ def _stages(vehicle: VehicleParams, n, dtype, stages):
     return stage_vehicles(vehicle, jnp.zeros(n, dtype), dtype) if stages is None else stages
 
 
-def rollout(x0, U, vehicle: VehicleParams, dt, d=None, stages=None):
-    """Predicted states (N, 5) x_1..x_N of the model from x0 (5,) under U (N, 2) (d: (2,)
-    disturbance; stages: the car per stage, ``stage_vehicles``, default ``vehicle`` unloaded)."""
+def rollout(x0, U, vehicle: VehicleParams, dt, d=None, stages=None, model: str = "ks",
+            substeps: int = 1):
+    """Predicted states (N, n) x_1..x_N of the model from x0 (n,) under U (N, 2) (d: (2,)
+    disturbance; stages: the car per stage, ``stage_vehicles``, default ``vehicle`` unloaded;
+    model, substeps: ``model_step``'s)."""
     d = jnp.zeros(2, U.dtype) if d is None else d
 
     def step(x, inp):
         u, car = inp
-        xn = model_step(x, u, d, car, dt)
+        xn = model_step(x, u, d, car, dt, model, substeps)
         return xn, xn
     return jax.lax.scan(step, x0, (U, _stages(vehicle, U.shape[0], U.dtype, stages)))[1]
 
@@ -231,16 +244,20 @@ def _cost(X, U, u_prev, p_ref, th_ref, v_ref, w, vehicle):
     return jnp.sum(r * r) + jnp.sum(w_rate * dU * dU) + jnp.sum(w_mag * U * U)
 
 
-def ocp_cost(x0, U, u_prev, ref_h: RefPoint, w: MPCWeights, vehicle: VehicleParams, dt, d=None):
-    """The OCP objective for inputs U (N, 2) from x0 (5,) with horizon reference ref_h (N,): a scalar."""
+def ocp_cost(x0, U, u_prev, ref_h: RefPoint, w: MPCWeights, vehicle: VehicleParams, dt, d=None,
+             model: str = "ks", substeps: int = 1):
+    """The OCP objective for inputs U (N, 2) from x0 (5,) ((7,) for "dst") with horizon
+    reference ref_h (N,): a scalar."""
     stages = stage_vehicles(vehicle, ref_h.a_par, U.dtype)
-    X = rollout(x0, U, vehicle, dt, d, stages)
+    X = rollout(x0, U, vehicle, dt, d, stages, model, substeps)
     th = heading_reference(ref_h, x0[2], stages, w.slip_heading)
     return _cost(X, U, u_prev, ref_h.xy, th, ref_h.speed, w, vehicle)
 
 
 def _state_derivatives(x, p_ref, th_ref, v_ref, w: MPCWeights, vehicle: VehicleParams):
-    """Gauss-Newton gradient g (5,) and diagonal Hessian h (5,) of the state cost of x (5,) (halved)."""
+    """Gauss-Newton gradient g (n,) and diagonal Hessian h (n,) of the state cost of x (n,)
+    (halved; the cost reads the first five states only, so a "dst" state's yaw rate and slip
+    get zeros)."""
     relu = lambda z: jnp.maximum(z, 0.0)  # noqa: E731
     over_d = relu(jnp.abs(x[3]) - vehicle.delta_max)
     over_v = relu(x[4] - vehicle.v_max)
@@ -253,33 +270,38 @@ def _state_derivatives(x, p_ref, th_ref, v_ref, w: MPCWeights, vehicle: VehicleP
     h = jnp.stack([w.q_pos * one, w.q_pos * one, w.q_head * one,
                    w.w_bound * (over_d > 0),
                    w.q_v + w.w_bound * ((over_v > 0) | (under_v > 0))]).astype(x.dtype)
-    return g, h
+    pad = jnp.zeros(x.shape[0] - 5, x.dtype)
+    return jnp.concatenate([g, pad]), jnp.concatenate([h, pad])
 
 
-def _linearise(x0, U, X, u_prev, p_ref, th_ref, v_ref, w, vehicle, dt, d, stages):
+def _linearise(x0, U, X, u_prev, p_ref, th_ref, v_ref, w, vehicle, dt, d, stages, model="ks",
+               substeps=1):
     """Model Jacobians and cost derivatives along (X, U): the inputs of ``backward_pass``.
 
     Returns a tuple of (N, ...) arrays: J (N, 5, 3), the derivatives of
     ``ks_step``'s x, y, theta (columns) at x_0..x_{N-1} along theta, delta, v, a,
-    delta_dot (rows; the only non-trivial entries, see ``backward_pass``);
-    g, h (N, 5) the state-cost gradient and diagonal Hessian at x_1..x_N;
+    delta_dot (rows; the only non-trivial entries, see ``backward_pass``), or for "dst"
+    J (N, 7, 7), the derivatives of all seven states along theta, delta, v, r, beta, a,
+    delta_dot; g, h (N, n) the state-cost gradient and diagonal Hessian at x_1..x_N;
     du (N, 2) the input changes u_k - u_{k-1}.
     """
     Xprev = jnp.concatenate([x0[None], X[:-1]])
     Uprev = jnp.concatenate([u_prev[None], U[:-1]])
-    eye = jnp.eye(5, dtype=U.dtype)
+    n = x0.shape[0]
+    eye = jnp.eye(n, dtype=U.dtype)
+    rows = 3 if model == "ks" else n
 
-    def jac(x, u, car):   # five forward-mode directions instead of a dense 5 x 7 Jacobian
-        tangent = lambda e: jax.jvp(lambda z: model_step(z[:5], z[5:], d, car, dt),  # noqa: E731
-                                    (jnp.concatenate([x, u]),),
-                                    (jnp.concatenate([jnp.zeros(2, x.dtype), e]),))[1][:3]
+    def jac(x, u, car):   # forward-mode directions past x and y (they enter nothing)
+        tangent = lambda e: jax.jvp(  # noqa: E731
+            lambda z: model_step(z[:n], z[n:], d, car, dt, model, substeps),
+            (jnp.concatenate([x, u]),), (jnp.concatenate([jnp.zeros(2, x.dtype), e]),))[1][:rows]
         return jax.vmap(tangent)(eye)
     Jm = jax.vmap(jac)(Xprev, U, stages)
     g, h = jax.vmap(_state_derivatives, (0, 0, 0, 0, None, None))(X, p_ref, th_ref, v_ref, w, vehicle)
     return Jm, g, h, U - Uprev
 
 
-def _forward(x0, u_prev, U, X, k, K, alpha, lo, hi, stages, dt, d):
+def _forward(x0, u_prev, U, X, k, K, alpha, lo, hi, stages, dt, d, model="ks", substeps=1):
     """Closed-loop rollout u = clip(U + alpha k + K (z - z_bar)) of the nominal model: (U_new, X_new)."""
     Zbar = jnp.concatenate([jnp.concatenate([x0[None], X[:-1]]),
                             jnp.concatenate([u_prev[None], U[:-1]])], -1)
@@ -288,9 +310,9 @@ def _forward(x0, u_prev, U, X, k, K, alpha, lo, hi, stages, dt, d):
         x, up = carry
         ub, kk, KK, zb, car = inp
         dz = jnp.concatenate([x, up]) - zb
-        fb = sum(KK[:, j] * dz[j] for j in range(7))        # unrolled: see the note above
+        fb = sum(KK[:, j] * dz[j] for j in range(dz.shape[0]))  # unrolled: see the note above
         u = jnp.clip(ub + alpha * kk + fb, lo, hi)
-        xn = model_step(x, u, d, car, dt)
+        xn = model_step(x, u, d, car, dt, model, substeps)
         return (xn, u), (u, xn)
 
     return jax.lax.scan(step, (x0, u_prev), (U, k, K, Zbar, stages))[1]
@@ -301,7 +323,8 @@ def solve(x0, U, u_prev, ref_h: RefPoint, w: MPCWeights, vehicle: VehicleParams,
     """Run the fixed budget of iLQR (Gauss-Newton) iterations from the initial guess U.
 
     Args:
-      x0: (5,) measured state; U: (N, 2) initial inputs (clipped into the box);
+      x0: (5,) measured state ((7,) with ``config.model`` "dst", ``vehicle.dst_state``);
+      U: (N, 2) initial inputs (clipped into the box);
       u_prev: (2,) input applied last; ref_h: horizon reference (N,).
       iters: iteration count (default ``config.gn_iters``); may be a traced
         integer, so that one compiled solver serves every budget.
@@ -317,15 +340,17 @@ def solve(x0, U, u_prev, ref_h: RefPoint, w: MPCWeights, vehicle: VehicleParams,
     alphas = jnp.array(config.alphas, U.dtype)
     cost = lambda X, Uc: _cost(X, Uc, u_prev, ref_h.xy, th_ref, ref_h.speed, w, vehicle)  # noqa: E731
     d = jnp.zeros(2, U.dtype) if d is None else jnp.asarray(d, U.dtype)
-    X = rollout(x0, U, vehicle, dt, d, stages)
+    model, sub = config.model, config.substeps
+    X = rollout(x0, U, vehicle, dt, d, stages, model, sub)
     J0 = cost(X, U)
 
     def iteration(_, carry):
         U, X, J = carry
-        lin = _linearise(x0, U, X, u_prev, ref_h.xy, th_ref, ref_h.speed, w, vehicle, dt, d, stages)
+        lin = _linearise(x0, U, X, u_prev, ref_h.xy, th_ref, ref_h.speed, w, vehicle, dt, d, stages,
+                         model, sub)
         k, K = backward_pass(lin, U, lo, hi, w, dt)
-        Uc, Xc = jax.vmap(_forward, (None, None, None, None, None, None, 0) + (None,) * 5)(
-            x0, u_prev, U, X, k, K, alphas, lo, hi, stages, dt, d)
+        Uc, Xc = jax.vmap(_forward, (None, None, None, None, None, None, 0) + (None,) * 7)(
+            x0, u_prev, U, X, k, K, alphas, lo, hi, stages, dt, d, model, sub)
         Jc = jax.vmap(cost)(Xc, Uc)
         best = jnp.argmin(Jc)
         # keep the current inputs unless a step lowers the cost (monotone)
@@ -354,7 +379,7 @@ def init_state(x0, ref: Reference, t0, vehicle: VehicleParams, config: MPCConfig
 
 def mpc_step(state: MPCState, x, ref: Reference, t, w: MPCWeights, vehicle: VehicleParams,
              config: MPCConfig, period=None):
-    """One control step at time t [s] from state x (5,).
+    """One control step at time t [s] from state x (5,) ((7,) for ``config.model`` "dst").
 
     ``period``: time [s] since the last step (default ``config.dt``), for the
     disturbance estimate (``update_disturbance``, on when ``w.disturbance_gain > 0``).
@@ -368,9 +393,12 @@ def mpc_step(state: MPCState, x, ref: Reference, t, w: MPCWeights, vehicle: Vehi
     x = jnp.asarray(x, state.U.dtype)
     mask = jnp.stack([jnp.asarray(w.disturbance_lateral, x.dtype),
                       jnp.asarray(w.disturbance_yaw, x.dtype)])
-    d = update_disturbance(state.d, state.x_prev, state.u_prev, x, w.disturbance_gain, mask,
-                           vehicle, period)
-    d = jnp.where(t > 0, d, state.d)          # no previous step at the first one
+    if config.model == "dst":                 # its model has the slip the estimate stands in for
+        d = state.d
+    else:
+        d = update_disturbance(state.d, state.x_prev, state.u_prev, x, w.disturbance_gain, mask,
+                               vehicle, period)
+        d = jnp.where(t > 0, d, state.d)      # no previous step at the first one
     U, J = solve(x, state.U, state.u_prev, ref_h, w, vehicle, config, d=d)
     shifted = jnp.concatenate([U[1:], U[-1:]])
     return U[0], MPCState(U=shifted, u_prev=U[0], x_prev=x, d=d), J

@@ -131,13 +131,29 @@ def _augmented_jacobians(jm, dt):
     return A, B
 
 
+def _augmented_jacobians_dst(jm, dt):
+    """A (9 x 9) and B (9 x 2) of z = [x, u_prev] for the dynamic single track ("dst") from
+    ``jm[i, r]`` = d x_r / d(theta, delta, v, r, beta, a, delta_dot)_i. Structure (checked
+    in the tests): x and y enter nothing, theta enters only x and y, delta integrates
+    delta_dot; the rest is dense."""
+    n = 7
+    A = [[1.0 if r == c else 0.0 for c in range(2)]
+         + [jm[0, r] if r < 2 else (1.0 if r == 2 else 0.0)]
+         + [(1.0 if c == 3 else 0.0) if r == 3 else jm[c - 2, r] for c in range(3, n)]
+         + [0.0, 0.0] for r in range(n)] + [[0.0] * (n + 2), [0.0] * (n + 2)]
+    B = ([[0.0, dt] if r == 3 else [jm[5, r], jm[6, r]] for r in range(n)]
+         + [[1.0, 0.0], [0.0, 1.0]])
+    return A, B
+
+
 def _value_hessian(Qzz, Quz, Quu, K, Kt, Quzt, one):
-    """V_zz = Q_zz + K^T Q_uu K + K^T Q_uz + Q_uz^T K (7 x 7), symmetric: the upper triangle
+    """V_zz = Q_zz + K^T Q_uu K + K^T Q_uz + Q_uz^T K (nz x nz), symmetric: the upper triangle
     is built and mirrored."""
     KQ = _hold(_smm(Kt, Quu), one)
-    Vzz_new = [[None] * 7 for _ in range(7)]
-    for i in range(7):
-        for j in range(i, 7):
+    nz = len(Qzz)
+    Vzz_new = [[None] * nz for _ in range(nz)]
+    for i in range(nz):
+        for j in range(i, nz):
             e = _add(Qzz[i][j], _add(_dot(KQ[i], [K[0][j], K[1][j]]),
                                      _add(_dot(Kt[i], [Quz[0][j], Quz[1][j]]),
                                           _dot(Quzt[i], [K[0][j], K[1][j]]))))
@@ -152,37 +168,38 @@ def backward_pass(lin, U, lo, hi, w: "MPCWeights", dt: float, mu_reg: float = 1e
     stage cost. Structure of the nominal KS step used here (checked in the
     tests against the dense Jacobian): x and y enter nothing (translation
     invariance), theta enters only x and y, delta and v move by dt * input.
+    With the dynamic single track's Jacobians (``lin``'s J (N, 7, 7)) z is
+    ``[x (7), u_prev (2)]`` (``_augmented_jacobians_dst``).
 
     Args:
       lin: output of ``_linearise``; U: (N, 2) inputs; lo, hi: (2,) input box;
       w: weights; dt: step [s] (static).
     Returns:
-      k (N, 2) feed-forward steps (U + k inside the box) and K (N, 2, 7)
+      k (N, 2) feed-forward steps (U + k inside the box) and K (N, 2, nz)
       feedback gains, zero in the rows of inputs held at a bound.
     """
     Jm, g, h, du = lin
     wr = [w.r_da, w.r_ddd]
     wm = [w.r_a, w.r_dd]
-    n = U.shape[0]
-    zero = jnp.zeros_like(g[0, 0])
+    n, nx = g.shape
+    nz = nx + 2
+    augmented = _augmented_jacobians if nx == 5 else _augmented_jacobians_dst
     # stage k carries the state cost of x_k (k >= 1); x_N is the terminal cost
     g_st = jnp.concatenate([jnp.zeros_like(g[:1]), g[:-1]])
     h_st = jnp.concatenate([jnp.zeros_like(h[:1]), h[:-1]])
-    Vz0 = [g[-1, i] for i in range(5)] + [zero, zero]
-    Vzz0 = [[h[-1, i] if i == j and i < 5 else zero for j in range(7)] for i in range(7)]
 
     def step(carry, inp):
         Vz_a, Vzz_a = carry
         jm, gs, hs, d, u = inp          # jm[i, r]: d(x, y, theta)_r / d(theta, delta, v, a, ddot)_i
         one = 1.0 + 0.0 * hs[0]          # a runtime 1.0 that XLA cannot fold (see _hold)
-        Vz = [Vz_a[i] for i in range(7)]
-        Vzz = [[Vzz_a[i, j] for j in range(7)] for i in range(7)]
-        A, B = _augmented_jacobians(jm, dt)
-        lz = [gs[i] for i in range(5)] + [-wr[0] * d[0], -wr[1] * d[1]]
+        Vz = [Vz_a[i] for i in range(nz)]
+        Vzz = [[Vzz_a[i, j] for j in range(nz)] for i in range(nz)]
+        A, B = augmented(jm, dt)
+        lz = [gs[i] for i in range(nx)] + [-wr[0] * d[0], -wr[1] * d[1]]
         lu = [wr[0] * d[0] + wm[0] * u[0], wr[1] * d[1] + wm[1] * u[1]]
-        lzz = [[hs[i] if (i == j and i < 5) else (wr[i - 5] if i == j else 0.0)
-                for j in range(7)] for i in range(7)]
-        luz = [[0.0] * 5 + [-wr[0], 0.0], [0.0] * 6 + [-wr[1]]]
+        lzz = [[hs[i] if (i == j and i < nx) else (wr[i - nx] if i == j else 0.0)
+                for j in range(nz)] for i in range(nz)]
+        luz = [[0.0] * nx + [-wr[0], 0.0], [0.0] * (nx + 1) + [-wr[1]]]
         luu = [[wr[0] + wm[0] + mu_reg, 0.0], [0.0, wr[1] + wm[1] + mu_reg]]
 
         At, Bt = _st(A), _st(B)
@@ -205,7 +222,7 @@ def backward_pass(lin, U, lo, hi, w: "MPCWeights", dt: float, mu_reg: float = 1e
         out = (jnp.stack(kk), _dense(K, dtype))
         return (jnp.stack([jnp.asarray(e, dtype) for e in Vz]), _dense(Vzz_new, dtype)), out
 
-    dtype = U.dtype
-    init = (jnp.stack([jnp.asarray(e, dtype) for e in Vz0]), _dense(Vzz0, dtype))
+    init = (jnp.concatenate([g[-1], jnp.zeros(2, g.dtype)]),
+            jnp.diag(jnp.concatenate([h[-1], jnp.zeros(2, h.dtype)])))
     _, (k, K) = jax.lax.scan(step, init, (Jm, g_st, h_st, du, U), reverse=True, length=n)
     return k, K

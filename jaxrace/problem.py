@@ -83,8 +83,8 @@ def vehicle_params(config: Config) -> VehicleParams:
     v, s = config.vehicle, config.sim
     return VehicleParams(lf=v.wheelbase - s.lr, lr=s.lr, width=s.width, length=s.length,
                          delta_max=v.delta_max, delta_dot_max=s.delta_dot_max, a_max=s.a_max,
-                         v_switch=s.v_switch if s.v_switch > 0 else math.inf,
-                         v_min=s.speed_min, v_max=s.speed_max, grip_knee=s.grip_knee,
+                         v_switch=s.v_switch if s.v_switch > 0 else math.inf, v_min=s.speed_min,
+                         v_max=s.speed_max, grip_knee=s.grip_knee, yaw_inertia=s.inertia / s.mass,
                          **mpc_slip(config))
 
 
@@ -124,7 +124,7 @@ def plant_params(config: Config) -> PlantParams:
 def mpc_config(config: Config) -> MPCConfig:
     """The MPC's static settings from [sim]."""
     s = config.sim
-    return MPCConfig(horizon=s.mpc_horizon, dt=s.mpc_dt, gn_iters=s.mpc_iterations)
+    return MPCConfig(s.mpc_horizon, s.mpc_dt, s.mpc_iterations, model=s.mpc_model, substeps=s.mpc_substeps)
 
 
 def mpc_weights(config: Config) -> MPCWeights:

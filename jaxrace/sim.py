@@ -46,7 +46,7 @@ from jaxrace.grid import Grid, bilinear
 from jaxrace.mpc import MPCConfig, MPCWeights, init_state, mpc_step
 from jaxrace.plant import PlantParams
 from jaxrace.reference import Reference
-from jaxrace.vehicle import VehicleParams, ks_step, plant_step
+from jaxrace.vehicle import VehicleParams, dst_state, dst_step, kinematic_yaw_and_slip, ks_step, plant_step
 
 PLANTS = ("kinematic",) + dyn.MODELS
 
@@ -264,8 +264,7 @@ def simulate(ref: Reference, friction: Grid, sdf: Grid, x0, vehicle: VehiclePara
       x0: (5,) start state at t = 0, near the reference's start (the MPC tracks
         ``q_ref(t)`` from t = 0 and the lap is counted from the start line);
         ``start_state(ref)`` for a flying start.
-      vehicle, weights: arrays/floats (no recompilation when they change);
-      config: static settings;
+      vehicle, weights: arrays/floats (no recompilation when they change); config: static;
       plant_params: the dynamic plants' parameters (also the delay and the noise stds);
       key: PRNG key of the observation noise (``config.noise``; default PRNGKey(0)).
     Returns:
@@ -286,7 +285,7 @@ def simulate(ref: Reference, friction: Grid, sdf: Grid, x0, vehicle: VehiclePara
     bufs = (jnp.zeros((J, 5), dtype), jnp.zeros((J, 2), dtype), jnp.zeros((J,), dtype),
             jnp.zeros((J,), jnp.int32), jnp.zeros((J,), bool))
     lap0 = _lap_init(ref, _plant_start(x0, ref, friction, config, pp), x0[:2])
-    mpc0 = init_state(x0, ref, 0.0, vehicle, config.mpc)
+    mpc0 = init_state(_mpc_state(x0, lap0.x, vehicle, config), ref, 0.0, vehicle, config.mpc)
     line0 = dyn.delay_init(mpc0.u_prev, pp.delay_steps, length=config.delay)
     carry = (jnp.asarray(0, jnp.int32), lap0, mpc0, line0, jnp.zeros(2, dtype), bufs)
 
@@ -298,10 +297,11 @@ def simulate(ref: Reference, friction: Grid, sdf: Grid, x0, vehicle: VehiclePara
         n, lap, mpc, line, _, (xs, us, es, ims, vs) = carry
         lap, (e_hat, i_min, valid) = _measure(lap, n, ref, config, pp)
         x = _observed(lap.x, config, pp)
-        seen = dyn.noisy_observation(x, jax.random.fold_in(key, n), pp) if config.noise else x
+        seen = _mpc_state(dyn.noisy_observation(x, jax.random.fold_in(key, n), pp) if config.noise else x,
+                          lap.x, vehicle, config)
         t_now = reference_time(lap, n, ref, config)
         if config.delay > 0 and config.compensate:
-            x_mpc, t_mpc = _predict_over_delay(seen, line, vehicle, dt_c), t_now + line.steps * dt_c
+            x_mpc, t_mpc = _predict_over_delay(seen, line, vehicle, dt_c, config.mpc), t_now + line.steps * dt_c
         else:
             x_mpc, t_mpc = seen, t_now
         u, mpc_new, _ = mpc_step(mpc, x_mpc, ref, t_mpc, weights, vehicle, config.mpc, dt_c)
@@ -330,14 +330,27 @@ def _plant_start(x0, ref: Reference, friction: Grid, config: SimSettings, pp):
     return dyn.steady_cornering(x7, ref.curvature[0], mu0, pp, config.plant)
 
 
-def _predict_over_delay(x, line, vehicle: VehicleParams, period):
-    """The seen state x (5,) carried forward by the KS model over the pending inputs of the
-    delay line (``plant.delay_pending``), one controller period each."""
+def _mpc_state(seen, x_plant, vehicle: VehicleParams, config: SimSettings):
+    """What the MPC plans from: the seen kinematic state (5,), or for its "dst" model that
+    state with the plant's yaw rate and body slip (an IMU's yaw rate and a slip estimate; on
+    the kinematic plant those of a car that does not slip), (7,)."""
+    if config.mpc.model == "ks":
+        return seen
+    if config.plant == "kinematic":
+        return dst_state(seen, *kinematic_yaw_and_slip(seen, vehicle))
+    return dst_state(seen, x_plant[5], x_plant[6])
+
+
+def _predict_over_delay(x, line, vehicle: VehicleParams, period, mpc_config: MPCConfig = MPCConfig()):
+    """The seen state x (5,) ((7,) for the "dst" MPC) carried forward by the MPC's model over
+    the pending inputs of the delay line (``plant.delay_pending``), one controller period each."""
     inputs, pending = dyn.delay_pending(line)
 
     def step(xs, inp):
         u, live = inp
-        return jnp.where(live, ks_step(xs, u, vehicle, period), xs), None
+        nxt = (ks_step(xs, u, vehicle, period) if mpc_config.model == "ks"
+               else dst_step(xs, u, vehicle, period, mpc_config.substeps))
+        return jnp.where(live, nxt, xs), None
 
     return jax.lax.scan(step, x, (inputs.astype(x.dtype), pending))[0]
 

@@ -77,6 +77,8 @@ class VehicleParams(NamedTuple):
       load_height: centre-of-gravity height [m] of the load transfer the MPC's slip model
         takes from the reference's longitudinal acceleration (``loaded_slip``); 0 (default):
         none.
+      yaw_inertia: yaw moment of inertia per unit mass ``I / m`` [m^2] of the MPC's dynamic
+        model (``dst_dynamics``).
     """
 
     lf: float = _V.wheelbase - _S.lr
@@ -94,6 +96,7 @@ class VehicleParams(NamedTuple):
     slip_front: float = 0.0
     slip_rear: float = 0.0
     load_height: float = 0.0
+    yaw_inertia: float = _S.inertia / _S.mass
 
     @property
     def wheelbase(self):
@@ -207,6 +210,69 @@ def plant_step(x, u, friction: Grid, p: VehicleParams, dt):
     def f(xs, us):
         return plant_dynamics(xs, us, friction_at(friction, xs[:2]), p)
     return rk4(f, x, u, dt)
+
+
+#: Speed [m/s] below which ``dst_dynamics`` holds its 1/v terms (the slip dynamics' stiffness
+#: grows as 1/v; RK4 at 0.0125 s is stable on it above about 0.5 m/s, as the plant's at 0.01 s).
+DST_SPEED_FLOOR = 0.5
+
+
+def dst_dynamics(z, u, p: VehicleParams):
+    """The MPC's dynamic single-track model: linear tyres, yaw rate and body slip (7,), (2,) -> (7,).
+
+    State ``z = [x_r, y_r, theta, delta, v_r, r, beta]``: the KS state (rear-axle position,
+    heading, steering, the rear axle's speed along the heading ``v_r = v cos(beta)``) plus the
+    yaw rate ``r`` [rad/s] and the slip angle ``beta`` at the centre of gravity [rad]; input
+    ``[a, delta_dot]`` (``a`` the CoG's ``v'``, as in CommonRoad). The equations are
+    CommonRoad's ST (``plant.st_dynamics``) with the tyre force per unit mass
+    ``F_y / m = (g l / L) alpha / slip`` of ``p.slip_front`` / ``p.slip_rear`` (``1 / (mu C_S)``),
+    written in z (``p_r = p_cog - lr (cos, sin)(theta)``)::
+
+        alpha_f = delta - beta - lf r / v     alpha_r = -beta + lr r / v     v = v_r / cos(beta)
+        r'      = (lf F_yf - lr F_yr) / I     beta' = (F_yf + F_yr) / (m v) - r
+        p_r'    = v (cos, sin)(theta + beta) + lr r (sin, -cos)(theta)
+        v_r'    = a cos(beta) - v sin(beta) beta'
+
+    The axle loads are the static ones: the load transfer enters through the slips
+    (``loaded_slip`` by the reference's acceleration, ``mpc.stage_vehicles``), not through the
+    input ``a`` (see ``ks_dynamics`` for why). Its steady state at zero input is
+    ``ks_dynamics``' with the same slips. No actuator limits and no friction limit: the MPC
+    knows the tyres' stiffness, not the grip. Why: the KS model has no yaw dynamics, so near
+    the grip limit it cannot predict the ST car's lagging yaw, or its yaw instability when it
+    brakes (critical speed 5-7 m/s on f1tenth_gym's tyres), and chases them bang-bang.
+    """
+    theta, delta, v_r, r, beta = z[2], z[3], z[4], z[5], z[6]
+    lwb = p.wheelbase
+    v = v_r / jnp.cos(beta)
+    vs = jnp.where(jnp.abs(v) < DST_SPEED_FLOOR, jnp.where(v < 0, -DST_SPEED_FLOOR, DST_SPEED_FLOOR), v)
+    f_f = p.g * p.lr / lwb * (delta - beta - p.lf * r / vs) / p.slip_front
+    f_r = p.g * p.lf / lwb * (-beta + p.lr * r / vs) / p.slip_rear
+    d_beta = (f_f + f_r) / vs - r
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    course = theta + beta
+    return jnp.stack([v * jnp.cos(course) + p.lr * r * s, v * jnp.sin(course) - p.lr * r * c,
+                      r, u[1], u[0] * jnp.cos(beta) - v * jnp.sin(beta) * d_beta,
+                      (p.lf * f_f - p.lr * f_r) / p.yaw_inertia, d_beta])
+
+
+def dst_step(z, u, p: VehicleParams, dt, substeps: int = 4):
+    """``substeps`` RK4 steps of ``dst_dynamics`` over dt [s] in all: (7,), (2,) -> (7,)."""
+    h = dt / substeps
+    for _ in range(substeps):
+        z = rk4(lambda zs, us: dst_dynamics(zs, us, p), z, u, h)
+    return z
+
+
+def dst_state(x5, r, beta):
+    """The MPC's dynamic state (7,) from the KS state x5 (5,), yaw rate r [rad/s] and slip beta [rad]."""
+    return jnp.concatenate([jnp.asarray(x5), jnp.stack([r, beta]).astype(jnp.asarray(x5).dtype)])
+
+
+def kinematic_yaw_and_slip(x5, p: VehicleParams):
+    """(r, beta) of a car that does not slip (KS, about the CoG): ``v tan(delta) / L`` and
+    ``atan(lr tan(delta) / L)``."""
+    tan_d = jnp.tan(x5[3])
+    return x5[4] * tan_d / p.wheelbase, jnp.arctan(p.lr * tan_d / p.wheelbase)
 
 
 def ks_step(x, u, p: VehicleParams, dt):
