@@ -15,6 +15,9 @@ and map update + warm CMA-ES + polish) at the defaults of ``jaxrace adapt`` (kid
 scenario ``high``, from the static raceline), alone and as ``loop.batch_step`` over
 4 states (compile apart, ahead of time). Results: ``benchmarks/results/bench_sim.json``.
 
+On the dynamic plants every batch runs with the KS and the dynamic single-track ("dst") MPC
+(``laps_per_s_vs_ks``: the dst row's throughput over the KS row's, same process).
+
 Run: ``python benchmarks/bench_sim.py [--batches 1 16 64 256] [--repeats 2] [--skip-casadi]
 [--skip-step] [--step-batch 4]``; ``--quick`` is a smoke run (batch 1, one repeat, no
 CasADi, a small config for the lap step) that writes ``bench_sim_quick.json`` instead.
@@ -87,14 +90,15 @@ def timed(fn, *args, repeats=2):
     return first, min(walls), min(cpus)
 
 
-def bench_batches(ref, sdf, fr, batches, repeats, gn_iters=2, plant="kinematic"):
+def bench_batches(ref, sdf, fr, batches, repeats, gn_iters=2, plant="kinematic", mpc_model="ks"):
     """Laps/s of ``simulate_batch`` per batch size; ``plant``: "kinematic" or a dynamic ST plant
-    (f1tenth_gym's PlantParams; its 1-step input delay on, observation noise off)."""
+    (f1tenth_gym's PlantParams; its 1-step input delay on, observation noise off);
+    ``mpc_model``: the MPC's prediction model ("dst": dynamic plants only)."""
     dynamic = plant != "kinematic"
     # the MPC as ``[sim]`` configures it for this plant (for the ST plants: the tyres' steady slip)
-    car = vehicle_params(load_config(None, {"sim": {"plant": plant}}))
-    cfg = SimSettings(n_steps=int(LAP_S / 0.05), mpc=M.MPCConfig(gn_iters=gn_iters), plant=plant,
-                      delay=1 if dynamic else 0)
+    car = vehicle_params(load_config(None, {"sim": {"plant": plant, "mpc_model": mpc_model}}))
+    cfg = SimSettings(n_steps=int(LAP_S / 0.05), mpc=M.MPCConfig(gn_iters=gn_iters, model=mpc_model),
+                      plant=plant, delay=1 if dynamic else 0)
     rows = []
     for b in batches:
         refs, frs, x0s = batch_inputs(ref, fr, b)
@@ -114,7 +118,8 @@ def bench_batches(ref, sdf, fr, batches, repeats, gn_iters=2, plant="kinematic")
                          max_state_difference=float(np.max(np.abs(
                              np.asarray(s_out.states) - np.asarray(out.states)))))
         steps = int(np.max(np.sum(np.asarray(out.valid), axis=1)))
-        row = dict(batch=b, plant=plant, gn_iters=gn_iters, compile_and_first_s=first, run_wall_s=wall,
+        row = dict(batch=b, plant=plant, mpc_model=mpc_model, gn_iters=gn_iters,
+                   compile_and_first_s=first, run_wall_s=wall,
                    plant_steps_per_s=steps * cfg.substeps * b / wall,
                    run_cpu_s=cpu, laps_per_s=b / wall, compile_s_est=max(first - wall, 0.0),
                    laps_completed=int(np.sum(np.asarray(out.lap_completed))),
@@ -127,7 +132,7 @@ def bench_batches(ref, sdf, fr, batches, repeats, gn_iters=2, plant="kinematic")
                 row["xla_output_bytes"] = int(ma.output_size_in_bytes)
             row["result_bytes"] = int(sum(np.asarray(a).nbytes for a in out))
         rows.append(row)
-        print(f"{plant:10s} batch {b:4d} gn={gn_iters}: {row['laps_per_s']:7.2f} laps/s (20 s budget), "
+        print(f"{plant:10s} {mpc_model:3s} batch {b:4d} gn={gn_iters}: {row['laps_per_s']:7.2f} laps/s (20 s budget), "
               f"{row['plant_steps_per_s']:8.0f} plant steps/s, {row['crashed']} crashed, run "
               f"{wall:6.2f} s wall / {cpu:6.2f} s CPU, compile+first {first:5.1f} s")
         if split:
@@ -296,8 +301,9 @@ def main():
     _, ref_dyn, _, _ = setup(grip=DYNAMIC_GRIP)
     res["dynamic_reference_grip"] = DYNAMIC_GRIP
     res["batches_dynamic"] = [row for plant in args.plants if plant != "kinematic"
+                              for model in ("ks", "dst")
                               for row in bench_batches(ref_dyn, sdf, fr, args.batches, args.repeats,
-                                                       plant=plant)]
+                                                       plant=plant, mpc_model=model)]
     if 64 in args.batches:
         res["batch64_one_iteration"] = bench_batches(ref, sdf, fr, [64], args.repeats, gn_iters=1)
     res["mpc_step"] = bench_mpc_step(ref, [1] if args.quick else [1, 64], args.repeats)
@@ -312,8 +318,13 @@ def main():
     res["load_avg_end"] = os.getloadavg()
     for rows in (res["batches"], res["batches_dynamic"]):
         for row in rows:
-            first = next(r for r in rows if r["plant"] == row["plant"])
+            first = next(r for r in rows if (r["plant"], r["mpc_model"]) == (row["plant"], row["mpc_model"]))
             row["speedup_vs_batch1"] = row["laps_per_s"] / first["laps_per_s"]
+            if row["mpc_model"] == "dst":   # against the KS MPC on the same plant and batch
+                ks = next(r for r in rows if (r["plant"], r["batch"], r["mpc_model"]) ==
+                          (row["plant"], row["batch"], "ks"))
+                row["laps_per_s_vs_ks"] = row["laps_per_s"] / ks["laps_per_s"]
+                row["compile_and_first_vs_ks"] = row["compile_and_first_s"] / ks["compile_and_first_s"]
     print(f"peak RSS {res['peak_rss_bytes'] / 2**30:.2f} GiB (whole process, incl. the largest batch)")
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(json.dumps(res, indent=2))

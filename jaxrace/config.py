@@ -225,7 +225,8 @@ def _validate_sim(config: Config, source: str) -> None:
                                    or sim.disturbance_gain > 0):
         raise ConfigError(f"{source}: [sim] mpc_model 'dst' needs a dynamic plant, mpc_slip_mu > 0 "
                           f"(its tyres' stiffness) and disturbance_gain 0, got plant {sim.plant!r}, "
-                          f"mpc_slip_mu {sim.mpc_slip_mu}, disturbance_gain {sim.disturbance_gain}")
+                          f"mpc_slip_mu {sim.mpc_slip_mu}, disturbance_gain {sim.disturbance_gain} "
+                          f"(set [sim] mpc_model = 'ks' for those)")
     if not sim.tyre_E <= 1.0:
         raise ConfigError(f"{source}: [sim] tyre_E must be <= 1 (the Magic Formula), got {sim.tyre_E}")
     for key in ("disturbance_gain", "disturbance_lateral", "disturbance_yaw", "mpc_slip_heading",

@@ -396,7 +396,7 @@ class SimConfig:
     mpc_horizon: int = 20
     mpc_dt: float = 0.05
     mpc_iterations: int = 2
-    mpc_model: str = "ks"
+    mpc_model: str = "dst"
     mpc_substeps: int = 4
     q_pos: float = 20.0
     q_head: float = 1.0

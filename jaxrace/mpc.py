@@ -75,7 +75,7 @@ class MPCConfig(NamedTuple):
     dt: float = _S.mpc_dt
     gn_iters: int = _S.mpc_iterations
     alphas: tuple = (1.0, 0.5, 0.25)
-    model: str = _S.mpc_model
+    model: str = "ks"        # as ``SimSettings.plant`` is "kinematic": the library's plain default
     substeps: int = _S.mpc_substeps
 
 

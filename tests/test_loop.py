@@ -176,7 +176,7 @@ def test_wheelbase_changes_the_simulated_car(setup):
     for wb in (0.3302, 0.40):
         # the kinematic plant: steering = atan(L kappa) (the ST car adds its understeer K a_y)
         cfg = dataclasses.replace(config, vehicle=dataclasses.replace(config.vehicle, wheelbase=wb),
-                                  sim=dataclasses.replace(config.sim, plant="kinematic"))
+                                  sim=dataclasses.replace(config.sim, plant="kinematic", mpc_model="ks"))
         p = dataclasses.replace(problem, config=cfg)
         ref = loop.reference_of(p, state.theta, p.cmap)
         lap = jax.jit(loop.drive)(p, ref, fr)

@@ -15,7 +15,8 @@ from jaxrace.vehicle import VehicleParams
 def test_derived_parameters_equal_the_config_defaults():
     c = Config()
     assert P.feedback_params(c) == FeedbackParams()
-    assert P.mpc_config(c) == MPCConfig()
+    # [sim] drives the ST car with the dynamic single-track MPC; the library's MPCConfig() is KS
+    assert P.mpc_config(c) == MPCConfig(model="dst")
     assert P.mpc_weights(c) == MPCWeights()
     car = P.vehicle_params(c)
     # the default plant is the ST car, whose tyres the MPC's model knows at mu = 1, loaded by
@@ -45,7 +46,8 @@ def test_the_mpc_knows_the_dynamic_plants_tyres_but_not_the_grip():
     st = P.vehicle_params(load(None, {"sim": {"plant": "st", "mpc_slip_mu": 0.8}}))
     assert math.isclose(st.slip_front, 1.0 / (0.8 * 4.718), rel_tol=1e-12)
     assert math.isclose(st.slip_rear, 1.0 / (0.8 * 5.4562), rel_tol=1e-12)
-    for sim in ({"plant": "kinematic", "mpc_slip_mu": 0.8}, {"plant": "st", "mpc_slip_mu": 0.0}):
+    for sim in ({"plant": "kinematic", "mpc_slip_mu": 0.8, "mpc_model": "ks"},
+                {"plant": "st", "mpc_slip_mu": 0.0, "mpc_model": "ks"}):
         car = P.vehicle_params(load(None, {"sim": sim}))
         assert car.slip_front == 0.0 and car.slip_rear == 0.0, sim
 
