@@ -19,7 +19,7 @@ On the dynamic plants every batch runs with the KS and the dynamic single-track 
 (``laps_per_s_vs_ks``: the dst row's throughput over the KS row's, same process).
 
 Run: ``python benchmarks/bench_sim.py [--batches 1 16 64 256] [--repeats 2] [--skip-casadi]
-[--skip-step] [--step-batch 4]``; ``--quick`` is a smoke run (batch 1, one repeat, no
+[--skip-step] [--step-batch 4] [--out FILE]``; ``--quick`` is a smoke run (batch 1, one repeat, no
 CasADi, a small config for the lap step) that writes ``bench_sim_quick.json`` instead.
 """
 from __future__ import annotations
@@ -277,6 +277,7 @@ def main():
     ap.add_argument("--skip-casadi", action="store_true")
     ap.add_argument("--skip-step", action="store_true", help="no closed-loop lap-step rows")
     ap.add_argument("--step-batch", type=int, default=4, help="states of the loop.batch_step row")
+    ap.add_argument("--out", default=None, help="result file (default results/bench_sim.json)")
     ap.add_argument("--quick", action="store_true",
                     help="smoke run: batch 1, one repeat, no CasADi, small lap-step config; "
                          "writes bench_sim_quick.json")
@@ -284,6 +285,8 @@ def main():
     if args.quick:
         args.batches, args.repeats, args.skip_casadi = [1], 1, True
     out_path = OUT.with_name("bench_sim_quick.json") if args.quick else OUT
+    if args.out:
+        out_path = Path(args.out)
     n_devices = devices.request_cpu_devices()   # before any JAX work ($JAXRACE_CPU_DEVICES)
     track, ref, sdf, fr = setup()
     print(f"jax {jax.__version__} on {n_devices} {jax.devices()[0].platform} device(s) "
