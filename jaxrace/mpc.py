@@ -36,6 +36,12 @@ small matrices are nested lists of scalars (see below): the fastest form for
 XLA on CPU. With the default budget from a warm start the first
 input agrees with IPOPT on the same OCP to about 1e-3 (tests).
 
+``MPCConfig.model = "dst"`` (``[sim] mpc_model``'s default): the prediction model is the dynamic
+single track with linear tyres (``vehicle.dst_dynamics``, state (7,): the KS state, yaw rate
+and body slip; 4 RK4 substeps), the same cost on the first five states, the Riccati pass on a
+9 x 9 augmented state (``mpc_riccati._augmented_jacobians_dst``). Why: the KS model has no yaw
+dynamics, and near the grip it chased the ST car's lagging yaw bang-bang (benchmarks/README.md).
+
 Optional (``MPCWeights.disturbance_gain`` > 0, off by default): offset-free MPC, the
 prediction model ``model_step`` = KS step + a sideways drift and a yaw-rate offset
 estimated from the last step's residual (``update_disturbance``); it removes the steady
