@@ -190,7 +190,7 @@ def backward_pass(lin, U, lo, hi, w: "MPCWeights", dt: float, mu_reg: float = 1e
 
     def step(carry, inp):
         Vz_a, Vzz_a = carry
-        jm, gs, hs, d, u = inp          # jm[i, r]: d(x, y, theta)_r / d(theta, delta, v, a, ddot)_i
+        jm, gs, hs, d, u = inp          # jm[i, r]: d x_r / d direction_i (``augmented``'s layout)
         one = 1.0 + 0.0 * hs[0]          # a runtime 1.0 that XLA cannot fold (see _hold)
         Vz = [Vz_a[i] for i in range(nz)]
         Vzz = [[Vzz_a[i, j] for j in range(nz)] for i in range(nz)]

@@ -43,10 +43,10 @@ import jax.numpy as jnp
 from jaxrace import plant as dyn
 from jaxrace.config import SimConfig as _S
 from jaxrace.grid import Grid, bilinear
-from jaxrace.mpc import MPCConfig, MPCWeights, init_state, mpc_step
+from jaxrace.mpc import MPCConfig, MPCWeights, init_state, model_step, mpc_step
 from jaxrace.plant import PlantParams
 from jaxrace.reference import Reference
-from jaxrace.vehicle import VehicleParams, dst_state, dst_step, kinematic_yaw_and_slip, ks_step, plant_step
+from jaxrace.vehicle import VehicleParams, dst_state, plant_step
 
 PLANTS = ("kinematic",) + dyn.MODELS
 
@@ -274,8 +274,7 @@ def simulate(ref: Reference, friction: Grid, sdf: Grid, x0, vehicle: VehiclePara
     lap of the batch ends), so a generous ``n_steps`` costs nothing. The samples after
     the end hold the frozen final state, the last input and ``valid = False``.
     """
-    if config.plant not in PLANTS:
-        raise ValueError(f"simulate: plant must be one of {PLANTS}, got {config.plant!r}")
+    _check_settings(config)
     dt_c = config.dt * config.substeps
     dtype = ref.xy.dtype
     x0 = jnp.asarray(x0, dtype)
@@ -319,6 +318,13 @@ def simulate(ref: Reference, friction: Grid, sdf: Grid, x0, vehicle: VehiclePara
     return _frozen_tail(lap, n_end, u_last, bufs, ref, config, pp)
 
 
+def _check_settings(config: SimSettings) -> None:
+    if config.plant not in PLANTS:
+        raise ValueError(f"simulate: plant must be one of {PLANTS}, got {config.plant!r}")
+    if config.mpc.model == "dst" and config.plant == "kinematic":
+        raise ValueError("simulate: the 'dst' MPC needs a dynamic plant (yaw rate, slip); use 'ks'")
+
+
 def _plant_start(x0, ref: Reference, friction: Grid, config: SimSettings, pp):
     """The plant's state at t = 0 from the kinematic x0 (5,): x0 itself for the kinematic
     plant; a dynamic car on a flying start already corners in steady state (its tyre slip
@@ -332,13 +338,9 @@ def _plant_start(x0, ref: Reference, friction: Grid, config: SimSettings, pp):
 
 def _mpc_state(seen, x_plant, vehicle: VehicleParams, config: SimSettings):
     """What the MPC plans from: the seen kinematic state (5,), or for its "dst" model that
-    state with the plant's yaw rate and body slip (an IMU's yaw rate and a slip estimate; on
-    the kinematic plant those of a car that does not slip), (7,)."""
-    if config.mpc.model == "ks":
-        return seen
-    if config.plant == "kinematic":
-        return dst_state(seen, *kinematic_yaw_and_slip(seen, vehicle))
-    return dst_state(seen, x_plant[5], x_plant[6])
+    state with the dynamic plant's yaw rate and body slip (an IMU's yaw rate and a slip
+    estimate), (7,)."""
+    return seen if config.mpc.model == "ks" else dst_state(seen, x_plant[5], x_plant[6])
 
 
 def _predict_over_delay(x, line, vehicle: VehicleParams, period, mpc_config: MPCConfig = MPCConfig()):
@@ -348,8 +350,8 @@ def _predict_over_delay(x, line, vehicle: VehicleParams, period, mpc_config: MPC
 
     def step(xs, inp):
         u, live = inp
-        nxt = (ks_step(xs, u, vehicle, period) if mpc_config.model == "ks"
-               else dst_step(xs, u, vehicle, period, mpc_config.substeps))
+        nxt = model_step(xs, u, jnp.zeros(2, xs.dtype), vehicle, period, mpc_config.model,
+                         mpc_config.substeps)
         return jnp.where(live, nxt, xs), None
 
     return jax.lax.scan(step, x, (inputs.astype(x.dtype), pending))[0]

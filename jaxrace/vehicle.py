@@ -268,13 +268,6 @@ def dst_state(x5, r, beta):
     return jnp.concatenate([jnp.asarray(x5), jnp.stack([r, beta]).astype(jnp.asarray(x5).dtype)])
 
 
-def kinematic_yaw_and_slip(x5, p: VehicleParams):
-    """(r, beta) of a car that does not slip (KS, about the CoG): ``v tan(delta) / L`` and
-    ``atan(lr tan(delta) / L)``."""
-    tan_d = jnp.tan(x5[3])
-    return x5[4] * tan_d / p.wheelbase, jnp.arctan(p.lr * tan_d / p.wheelbase)
-
-
 def ks_step(x, u, p: VehicleParams, dt):
     """One RK4 step [dt s] of the nominal KS model (the MPC's prediction model): (5,), (2,) -> (5,)."""
     return rk4(lambda xs, us: ks_dynamics(xs, us, p), x, u, dt)

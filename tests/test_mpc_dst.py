@@ -131,3 +131,11 @@ def test_dst_config_needs_a_dynamic_plant_and_known_tyres():
         with pytest.raises(ConfigError, match="mpc_model"):
             validate(config, "my.toml")
     validate(dataclasses.replace(base, sim=dataclasses.replace(base.sim, mpc_model="dst")))
+
+
+def test_the_simulator_refuses_the_dst_mpc_on_the_kinematic_plant(track_ref):
+    """The kinematic plant has no yaw rate or slip to hand over (and the MPC no tyres for it)."""
+    from jaxrace import sim
+    with pytest.raises(ValueError, match="dynamic plant"):
+        sim.simulate(track_ref, None, None, sim.start_state(track_ref),
+                     config=sim.SimSettings(plant="kinematic", mpc=CFG))
