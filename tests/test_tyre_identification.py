@@ -93,3 +93,17 @@ def test_a_straight_or_a_short_lap_keeps_the_previous_friction():
     short = jnp.arange(circle.shape[0]) < 15
     fit = tyre_identification.identify_mu(circle, short, PERIOD, P, 0.9)
     assert not bool(fit.fitted) and float(fit.mu) == 0.9 and int(fit.samples) < 15
+
+
+@pytest.mark.parametrize("v", [1.2, 1.4])
+def test_a_hairpin_at_sighting_speed_is_read(v):
+    """A 0.22 patch's hairpin as a sighting lap drives it (0.4 rad of steering at 1.2-1.4 m/s,
+    a_y 1.8-2.5 m/s^2, 0.85-1.2 of the circle: the linear tyres slide on): above ``V_MIN`` and
+    clear of the plant's kinematic branch (0.5 m/s) every rolling reading is within 2 % of
+    0.22 (with ``V_MIN`` 1.5, as before, none is made)."""
+    mu = 0.22
+    states = drive_open_loop(mu, v, lambda t: 0.4, seconds=6.0)
+    valid = jnp.ones(states.shape[0], bool)
+    reading = tyre_identification.rear_tyre_readings(states, valid, PERIOD, P)
+    local, known = (np.asarray(a) for a in tyre_identification.local_mu(reading))
+    assert known.sum() > 100 and np.all(np.abs(local[known] / mu - 1) < 0.02)
