@@ -357,18 +357,22 @@ def test_the_loop_fits_the_mpc_tyres_to_the_lap_it_drove(setup, mu):
     assert not laps[0].crashed and config.adapt.friction_start == 0.8
     cmap = loop.state_map(problem, new)
     A, B = float(cmap.a_par_nominal), float(cmap.a_perp_nominal)
-    reach = max(A, B) if problem.combined else np.hypot(A, B)
-    circle = float(new.mpc_slip_mu) * 9.81 / reach
-    M = np.asarray(new.M)
     corridor = np.asarray(problem.geometry.node_in_corridor)
-    if 0.8 * circle >= 1.0:
-        kept = (M >= 1.0) & corridor
-        assert kept.sum() > 100
-        assert M[kept].min() >= 0.8 * circle * (1 - 1e-9)
+    if config.adapt.limit_map == "split":    # each channel on its own semi-axis (the default)
+        # the longitudinal channel at adapt.par_share of the circle
+        channels = [(np.asarray(new.M), A / config.adapt.par_share), (np.asarray(new.M_perp), B)]
     else:
-        assert M[corridor].max() <= 0.8 * circle * (1 + 1e-9)
-        assert np.isclose(M[corridor], 0.8 * circle, rtol=1e-9).sum() > 100
-    assert M.max() <= circle * (1 + 1e-9)
+        channels = [(np.asarray(new.M), max(A, B) if problem.combined else np.hypot(A, B))]
+    for M, reach in channels:
+        circle = float(new.mpc_slip_mu) * 9.81 / reach
+        if 0.8 * circle >= 1.0:
+            kept = (M >= 1.0) & corridor
+            assert kept.sum() > 100
+            assert M[kept].min() >= 0.8 * circle * (1 - 1e-9)
+        else:
+            assert M[corridor].max() <= 0.8 * circle * (1 + 1e-9)
+            assert np.isclose(M[corridor], 0.8 * circle, rtol=1e-9).sum() > 100
+        assert M.max() <= circle * (1 + 1e-9)
 
 
 @pytest.mark.parametrize("limits,split", [("ellipse", False), ("box", False), ("ellipse", True)])
@@ -442,8 +446,9 @@ def test_friction_start_starts_the_corridor_at_a_share_of_the_circle(setup, limi
     mu, yes = jnp.asarray(1.1), jnp.asarray(True)
     started = loop.start_at_friction(p, cmap, mu, yes, yes)
     A, B = float(cmap.a_par_nominal), float(cmap.a_perp_nominal)
-    if split:
-        channels = [(M, np.asarray(started.M), A), (M[::-1], np.asarray(started.M_perp), B)]
+    if split:   # the longitudinal channel at adapt.par_share of the circle (default 0.85)
+        channels = [(M, np.asarray(started.M), A / cfg.adapt.par_share),
+                    (M[::-1], np.asarray(started.M_perp), B)]
     else:
         channels = [(M, np.asarray(started.M), np.hypot(A, B) if limits == "box" else max(A, B))]
     corridor = np.asarray(p.geometry.node_in_corridor)

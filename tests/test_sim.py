@@ -206,7 +206,8 @@ def test_progress_clock_reads_the_reference_at_the_cars_closest_point(setup):
         pos = jnp.asarray(ref.xy[k])
         lap = sim._lap_init(ref, jnp.concatenate([pos, jnp.zeros(3)]))
         lap, _ = sim._measure(lap, 40, ref, CFG)
-        assert float(sim.reference_time(lap, 40, ref, CFG)) == pytest.approx(40 * 0.05)
+        t = float(sim.reference_time(lap, 40, ref, CFG._replace(clock="time")))
+        assert t == pytest.approx(40 * 0.05)
         t = float(sim.reference_time(lap, 40, ref, CFG._replace(clock="progress")))
         expected = (k if k < K / 2 else k - K) * T / K      # the progress unwraps from the start
         assert t == pytest.approx(expected, abs=1e-6 * T)
