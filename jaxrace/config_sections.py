@@ -171,8 +171,8 @@ class AdaptConfig:
         had at the sample, ``feedback.limit_shares``) or "single" (the paper: one scale
         factor M per cell scales both limits). One factor scales a fixed 5 x 7 ellipse; a
         tyre gives a circle of radius mu g, and the ST car's braking is not bounded by grip
-        at all. On the dst MPC the split map was faster in 18 of the 20 rows of the sweep
-        (0.3-2.4 points) with as many crashes (benchmarks/README.md).
+        at all. On the default loop the split map is faster in 18 of the 20 rows of the sweep
+        (0.3-3.0 points), with 4 crashes in 900 laps against 7 (benchmarks/README.md).
       identify_slip: after every lap, refit the friction of the MPC's tyre-slip model
         (``sim.mpc_slip_mu`` is its first value) to the poses the car was seen at
         (``jaxrace.tyre_identification``; dynamic plants only). The planner is still told
@@ -189,7 +189,7 @@ class AdaptConfig:
         (``friction_start``) at this share of the friction circle, its lateral channel at the
         circle (1: both at the circle). The ST car's braking is not bounded by grip, but
         braking on the circle into a corner unloads its rear axle past its critical speed.
-        0.85 (default): kidney clean over eight seeds (1.0 crashed on the KS MPC).
+        0.85 (default): kidney clean over eight seeds on the dst MPC (best lap 6.377 s).
       local_friction: with ``friction_cap``, where the tyres read (``tyre_identification.
         local_mu``, a quarter second's rolling median) below this fraction of the lap's
         friction, the map nodes within ``radius`` of the car get that friction circle too:

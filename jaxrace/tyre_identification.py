@@ -42,8 +42,8 @@ from jaxrace.plant import PlantParams
 #: [m/s^2] (the slip of a straight is noise) and speed at least ``V_MIN`` [m/s]. ``V_MIN``
 #: keeps clear of the plants' kinematic branch (``[sim] v_kin``, 0.5 m/s), where a car shows
 #: no slip; 1.5 (before 2026-12-25) left unread the tightest hairpins, where the two patches
-#: are: a sighting lap takes JFR_racingv5's at 1.3-1.4 m/s, and read 0 of its 24 samples in
-#: the first patch (0.8: 21, each at 0.22, the truth).
+#: are: a sighting lap takes JFR_racingv5's at 1.3-1.4 m/s, and read none of the first patch's
+#: 24 samples before its apex (0.8: 21 from the end of the turn-in on, each at 0.22, the truth).
 A_Y_MIN = 1.5
 V_MIN = 0.8
 #: Fewer usable samples than this in a lap: no estimate (the model keeps its friction).
