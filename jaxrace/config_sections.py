@@ -166,13 +166,11 @@ class AdaptConfig:
         all later progressive steps is multiplied by this (1: off, the default; 0.5 on the
         kinematic plant; on the ST car at mu 0.9 it froze the map: f1_aut 4.2 % against 9.0 %).
       explore: the planner optimises on ``M + explore sqrt(V)`` (optimism where unsure).
-      limit_map: "split" (default since 2026-12-25: a longitudinal M and a lateral M_perp
-        per cell, each with its variance; every error updates them by the share each limit
-        had at the sample, ``feedback.limit_shares``) or "single" (the paper: one scale
-        factor M per cell scales both limits). One factor scales a fixed 5 x 7 ellipse; a
-        tyre gives a circle of radius mu g, and the ST car's braking is not bounded by grip
-        at all. On the default loop the split map is faster in 18 of the 20 rows of the sweep
-        (0.3-3.0 points), with 4 crashes in 900 laps against 7 (benchmarks/README.md).
+      limit_map: "split" (default: a longitudinal M and a lateral M_perp per cell, each with
+        its variance, every error shared by the share each limit had at the sample,
+        ``feedback.limit_shares``) or "single" (the paper: one M scales a fixed 5 x 7 ellipse;
+        a tyre gives a circle mu g). Split: 18 of the 20 sweep rows 0.3-3.0 points faster, 4
+        crashes in 900 laps against 7 (benchmarks/README.md).
       identify_slip: after every lap, refit the friction of the MPC's tyre-slip model
         (``sim.mpc_slip_mu`` is its first value) to the poses the car was seen at
         (``jaxrace.tyre_identification``; dynamic plants only). The planner is still told
@@ -187,9 +185,8 @@ class AdaptConfig:
         0.9 cost 3-5 points of lap time at every grip and removed no crash, 5 maps x 2 seeds).
       par_share: a split map's longitudinal channel is capped (``friction_cap``) and started
         (``friction_start``) at this share of the friction circle, its lateral channel at the
-        circle (1: both at the circle). The ST car's braking is not bounded by grip, but
-        braking on the circle into a corner unloads its rear axle past its critical speed.
-        0.85 (default): kidney clean over eight seeds on the dst MPC (best lap 6.377 s).
+        circle (1: both; 0.85, default, kidney clean over 8 seeds). The ST car's braking is
+        not bounded by grip, but braking on the circle unloads its rear past its critical speed.
       local_friction: with ``friction_cap``, where the tyres read (``tyre_identification.
         local_mu``, a quarter second's rolling median) below this fraction of the lap's
         friction, the map nodes within ``radius`` of the car get that friction circle too:
@@ -382,13 +379,10 @@ class SimConfig:
         gains nothing then, benchmarks/README.md). delay_compensation: the MPC plans from
         the seen state predicted over the inputs still in the delay line
         (``jaxrace.sim.SimSettings.compensate``).
-      reference_clock: where along the reference the MPC's horizon starts: "progress"
-        (default since 2026-12-25: at the reference's time of the car's closest point,
-        ``jaxrace.sim.reference_time``) or "time" (the paper's ``q_ref(t)`` at the lap's
-        clock). On progress a car that fell behind its plan (a slide, a slow exit) is not
-        chased after it with the grip it just lost: on the clock the dst MPC accelerated at
-        up to 2 m/s^2 above the plan at full lock in JFR_racingv5's 0.22 patch hairpins, and
-        the car slid into the wall (benchmarks/README.md).
+      reference_clock: where the MPC's horizon starts: "progress" (default: the reference's
+        time at the car's closest point, ``jaxrace.sim.reference_time``) or "time" (the paper's
+        ``q_ref(t)`` on the lap's clock, which chases a car that slid behind its plan: in
+        JFR's 0.22 patch hairpins the dst MPC accelerated 2 m/s^2 above the plan at full lock).
       noise_pos [m], noise_heading [rad], noise_steer [rad], noise_speed [m/s]: standard
         deviations of the Gaussian noise on what the controller sees (0: exact; a real
         car: about 0.02 m, 1 deg = 0.01745 rad, 0, 0.05 m/s; at those levels the MPC, which
