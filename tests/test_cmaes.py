@@ -98,7 +98,9 @@ def _compare_tells(n, lam, active, generations, big_p_sigma=False, seed=0):
     p = C.default_params(n, lam, active=active)
     if not active:  # the package is always active; plain CMA = its update with zero negative weights
         o._weights = np.asarray(p.weights).copy()
-    st = C.init(o._mean, o._sigma, p, stds=np.sqrt(np.diag(cov)))
+    # a copy: on CPU jnp.asarray may alias a numpy buffer, and cmaes updates its mean in place
+    # (``_mean +=``), possibly before our asynchronously dispatched tell has read it
+    st = C.init(o._mean.copy(), o._sigma, p, stds=np.sqrt(np.diag(cov)))
     if big_p_sigma:  # ||p_sigma|| far above the h_sigma threshold -> h_sigma = 0 branch
         v = 3.0 * np.sqrt(n) * rng.normal(size=n) / np.sqrt(n)
         v *= 5 * np.sqrt(n) / np.linalg.norm(v)
@@ -167,7 +169,7 @@ def test_lazy_update_equals_cmaes_package_with_the_stale_decomposition():
     rng = np.random.default_rng(4)
     o = CMA(mean=rng.normal(size=n), sigma=0.6, seed=2, population_size=lam)
     p = C.default_params(n, lam, eigen_gap=gap)
-    st = C.init(o._mean, o._sigma, p)
+    st = C.init(o._mean.copy(), o._sigma, p)   # a copy: see _compare_tells
     A = rng.normal(size=(n, n))
     ages = []
     for _ in range(9):
