@@ -319,6 +319,8 @@ def simulate(ref: Reference, friction: Grid, sdf: Grid, x0, vehicle: VehiclePara
 
 
 def _check_settings(config: SimSettings) -> None:
+    """ValueError for settings ``simulate`` cannot run (the library's guard; a config file
+    gets the same as a ConfigError from ``jaxrace.config``)."""
     if config.plant not in PLANTS:
         raise ValueError(f"simulate: plant must be one of {PLANTS}, got {config.plant!r}")
     if config.mpc.model == "dst" and config.plant == "kinematic":
